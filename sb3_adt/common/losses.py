@@ -1,0 +1,35 @@
+"""The low-level policy objectives: advantage-weighted regression (ADT) and plain regression (DT)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch as th
+
+
+def awr_weights(advantages: th.Tensor | np.ndarray, beta: float, clip: float = 100.0) -> th.Tensor:
+    """
+    Advantage weights ``min(exp(beta * A), clip)`` of the paper's equation (3), with ``beta = 1 / alpha``.
+
+    :param advantages: A(s, a) per step, on unscaled values (the prompt scale never enters the weight)
+    :param beta: inverse temperature
+    :param clip: upper bound of the weight, 100 as in IQL and HIQL
+    """
+    advantages = th.as_tensor(advantages, dtype=th.float32)
+    # Clamping the exponent first keeps exp finite for any advantage.
+    return th.exp((beta * advantages).clamp(max=float(np.log(clip))))
+
+
+def weighted_regression(pred: th.Tensor, target: th.Tensor, weights: th.Tensor, masks: th.Tensor) -> th.Tensor:
+    """
+    Masked, weighted per-timestep action regression, the loss of every low-level policy here.
+
+    ``-log pi(a | s, p)`` of the paper is a squared error for the deterministic (tanh) transformer policy;
+    AWR passes the advantage weights, DT passes ones.
+
+    :param pred: predicted actions, (B, K, action_dim)
+    :param target: dataset actions, (B, K, action_dim)
+    :param weights: per-step weights, (B, K)
+    :param masks: 1 on real steps, 0 on padding, (B, K)
+    """
+    per_step = (pred - target).pow(2).mean(-1)
+    return (per_step * weights * masks).sum() / masks.sum().clamp(min=1.0)

@@ -1,0 +1,410 @@
+"""``OfflineAlgorithm``: SB3's ``BaseAlgorithm`` contract for learning from a fixed Minari dataset."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Any, TypeVar
+
+import minari
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback, ProgressBarCallback
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import check_for_correct_spaces, configure_logger, safe_mean
+from stable_baselines3.common.vec_env.patch_gym import _convert_space
+
+from sb3_adt.common.datasets import OfflineData
+from sb3_adt.common.losses import weighted_regression
+from sb3_adt.common.policies import HierarchicalTransformerPolicy
+from sb3_adt.common.samplers import SegmentSampler, TransitionSampler
+
+SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
+
+
+class OfflineProgressBarCallback(ProgressBarCallback):
+    """SB3's progress bar, advanced by one gradient step per call (there is no env to count steps of)."""
+
+    def _on_step(self) -> bool:
+        self.pbar.update(1)
+        return True
+
+
+def _check_action_space(action_space: spaces.Space, source: str) -> None:
+    if not isinstance(action_space, spaces.Box):
+        raise ValueError(
+            f"{source} has action space {action_space}; sb3_adt supports only continuous Box action spaces "
+            "(the transformer regresses actions through tanh). Use a dataset/env with Box actions."
+        )
+    if not np.all(np.isfinite(action_space.low)) or not np.all(np.isfinite(action_space.high)):
+        raise ValueError(f"{source} has an unbounded action space {action_space}; its bounds must be finite.")
+
+
+class OfflineAlgorithm(BaseAlgorithm):
+    """
+    Base of the offline algorithms: a dataset in, ``learn()`` over gradient steps of the low-level transformer.
+
+    At the start of the first ``learn`` the embedded critic is pretrained once for ``critic_steps`` (logged under
+    ``critic/``), then the dataset is relabeled with the high-level policy's prompts and the loss weights; a
+    saved model never pretrains again. ``num_timesteps`` counts transformer gradient steps, so SB3's callbacks
+    (``EvalCallback``, ``CheckpointCallback``), logger and progress bar work unchanged. The env, when given,
+    is only used for evaluation and to check spaces.
+
+    :param policy: the policy model (an alias from ``policy_aliases`` or a class)
+    :param dataset: a Minari dataset id, a ``MinariDataset`` or an :class:`OfflineData`; None only when loading
+    :param env: optional environment for evaluation; its spaces must match the dataset's
+    :param learning_rate: transformer learning rate (AdamW)
+    :param batch_size: transformer minibatch size (segments)
+    :param context_len: K, timesteps per segment
+    :param warmup_steps: linear learning-rate warm-up of the transformer
+    :param max_grad_norm: gradient clipping of the transformer
+    :param critic_steps: gradient steps of the critic pretraining
+    :param critic_batch_size: critic minibatch size (transitions)
+    :param reward_scale: critic rewards are ``reward * reward_scale + reward_shift``
+    :param reward_shift: see ``reward_scale`` (e.g. -1 for AntMaze)
+    :param download: download a dataset id that is not present locally
+    :param tensorboard_log: the log location for tensorboard (if None, no logging)
+    :param policy_kwargs: additional arguments for the policy on creation
+    :param verbose: 0 no output, 1 info, 2 debug
+    :param seed: seed for the pseudo random generators
+    :param device: device (cpu, cuda, ...)
+    :param _init_setup_model: whether or not to build the network at the creation of the instance
+    """
+
+    policy: HierarchicalTransformerPolicy
+
+    def __init__(
+        self,
+        policy: str | type[HierarchicalTransformerPolicy],
+        dataset: str | minari.MinariDataset | OfflineData | None = None,
+        env: GymEnv | str | None = None,
+        learning_rate: float | Schedule = 1e-4,
+        batch_size: int = 256,
+        context_len: int = 20,
+        warmup_steps: int = 10_000,
+        max_grad_norm: float = 0.25,
+        critic_steps: int = 1_000_000,
+        critic_batch_size: int = 256,
+        reward_scale: float = 1.0,
+        reward_shift: float = 0.0,
+        download: bool = False,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        data = (
+            dataset
+            if isinstance(dataset, OfflineData) or dataset is None
+            else OfflineData.from_minari(dataset, download)
+        )
+        if data is not None:
+            _check_action_space(data.action_space, f"Dataset '{data.dataset_id}'")
+        super().__init__(
+            policy=policy,
+            env=env,
+            learning_rate=learning_rate,
+            policy_kwargs=policy_kwargs,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            support_multi_env=True,
+            seed=seed,
+        )
+        self.data = data
+        self.batch_size = batch_size
+        self.context_len = context_len
+        self.warmup_steps = warmup_steps
+        self.max_grad_norm = max_grad_norm
+        self.critic_steps = critic_steps
+        self.critic_batch_size = critic_batch_size
+        self.reward_scale = reward_scale
+        self.reward_shift = reward_shift
+        self.critic_pretrained = False
+        self._critic_num_timesteps = 0
+        self._segment_sampler: SegmentSampler | None = None
+        if data is not None:
+            self.dataset_id = data.dataset_id
+            self.max_timestep = int(data.episode_lengths.max()) + 1
+            if self.env is not None:
+                self._check_env(self.env, data.observation_space, data.action_space)
+            self.observation_space, self.action_space = data.observation_space, data.action_space
+        elif self.env is not None:
+            _check_action_space(self.env.action_space, "The env")
+        elif _init_setup_model:
+            raise ValueError(
+                f"{type(self).__name__} needs a dataset: pass dataset='<minari id>' or a minari.MinariDataset "
+                f"(to use a trained model, {type(self).__name__}.load(path) needs none)."
+            )
+        if _init_setup_model:
+            self._setup_model()
+
+    # ---- model ---------------------------------------------------------------------------------------------
+
+    def _policy_kwargs(self) -> dict[str, Any]:
+        """Arguments the algorithm passes to its policy besides ``policy_kwargs``."""
+        return dict(context_len=self.context_len, max_timestep=getattr(self, "max_timestep", 1000))
+
+    def _setup_model(self) -> None:
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        self.policy = self.policy_class(
+            self.observation_space,
+            self.action_space,
+            self.lr_schedule,
+            **{**self._policy_kwargs(), **self.policy_kwargs},
+        ).to(self.device)
+        if self.data is not None and not self.critic_pretrained:
+            self.policy.set_state_normalization(*self.data.state_stats())
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "data", "_segment_sampler"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.optimizer", *self._critic_optimizer_names()], []
+
+    def _critic_optimizer_names(self) -> list[str]:
+        return []
+
+    @staticmethod
+    def _check_env(env: GymEnv, observation_space: spaces.Space, action_space: spaces.Space) -> None:
+        try:
+            check_for_correct_spaces(env, observation_space, action_space)
+        except ValueError as error:
+            raise ValueError(
+                f"The env does not match the model/dataset: {error}. Pass an env of the task the dataset was "
+                "collected on (for a Minari dataset: dataset.recover_environment(eval_env=True))."
+            ) from None
+
+    def set_dataset(self, dataset: str | minari.MinariDataset | OfflineData, download: bool = False) -> None:
+        """Attach a dataset to a loaded model to train it further; its spaces must match the model's."""
+        data = dataset if isinstance(dataset, OfflineData) else OfflineData.from_minari(dataset, download)
+        if data.observation_space != self.observation_space or data.action_space != self.action_space:
+            raise ValueError(
+                f"Dataset '{data.dataset_id}' spaces ({data.observation_space}, {data.action_space}) do not match "
+                f"the model's ({self.observation_space}, {self.action_space})."
+            )
+        self.data, self._segment_sampler = data, None
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfOfflineAlgorithm],
+        path: Any,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        dataset: str | minari.MinariDataset | OfflineData | None = None,
+        **kwargs: Any,
+    ) -> SelfOfflineAlgorithm:
+        """
+        Load a model from a zip file; no dataset is needed to predict, pass ``dataset`` to train further.
+
+        :param path: path to the zip file
+        :param env: optional evaluation env; its spaces must match the saved model's
+        :param device: device to load the model on
+        :param dataset: optional dataset to continue training on
+        """
+        if env is not None:
+            from stable_baselines3.common.save_util import load_from_zip_file
+
+            data, _, _ = load_from_zip_file(path, device="cpu", load_data=True)
+            if hasattr(path, "seek"):
+                path.seek(0)
+            if data is not None:
+                env = cls._wrap_env(env, data.get("verbose", 0))
+                cls._check_env(env, _convert_space(data["observation_space"]), _convert_space(data["action_space"]))
+        model = super().load(path, env=env, device=device, **kwargs)
+        if dataset is not None:
+            model.set_dataset(dataset)
+        return model
+
+    # ---- hooks of the concrete algorithms ------------------------------------------------------------------
+
+    def _critic_update(self, sampler: TransitionSampler) -> dict[str, float]:
+        """One gradient step of the embedded critic."""
+        return {}
+
+    def _relabel(self, rows: np.ndarray, states: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Training prompts (n, prompt_dim) and loss weights (n,) of the dataset rows ``rows``, from the trained
+        critic and high-level policy; ``states`` and ``actions`` are those rows, normalized and scaled.
+        """
+        raise NotImplementedError
+
+    # ---- data -----------------------------------------------------------------------------------------------
+
+    def _require_data(self) -> OfflineData:
+        if self.data is None:
+            raise ValueError(
+                "This model has no dataset (models are saved without theirs). To train it further, pass "
+                f"dataset=... to {type(self).__name__}.load() or call model.set_dataset(...)."
+            )
+        return self.data
+
+    def _dataset_tensors(self) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """Normalized states, next states and actions scaled to [-1, 1], as tensors on the device."""
+        data = self._require_data()
+        with th.no_grad():
+            to = lambda x: th.as_tensor(x, device=self.device)  # noqa: E731
+            states = self.policy.normalize(to(data.states))
+            next_states = self.policy.normalize(to(data.next_states))
+        actions = np.clip(self.policy.scale_action(data.actions), -1.0, 1.0)
+        return states, next_states, th.as_tensor(actions, dtype=th.float32, device=self.device)
+
+    def _make_transition_sampler(self) -> TransitionSampler:
+        data = self._require_data()
+        states, next_states, actions = self._dataset_tensors()
+        return TransitionSampler(
+            states, actions, data.rewards * self.reward_scale + self.reward_shift, next_states,
+            data.terminations.astype(np.float32), device=self.device, seed=self.seed,
+        )  # fmt: skip
+
+    def _make_segment_sampler(self) -> SegmentSampler:
+        data = self._require_data()
+        states, _, actions = self._dataset_tensors()
+        with th.no_grad():
+            prompts, weights = [], []
+            # Chunks bound the memory of relabeling a large dataset.
+            for i in range(0, len(states), 65536):
+                rows = np.arange(i, min(i + 65536, len(states)))
+                p, w = self._relabel(rows, states[rows], actions[rows])
+                prompts.append(p)
+                weights.append(w)
+        prompts, weights = th.cat(prompts), th.cat(weights)
+        self.logger.record("relabel/weight_mean", weights.mean().item())
+        self.logger.record("relabel/weight_clipped_frac", (weights >= weights.max()).float().mean().item())
+        return SegmentSampler(
+            states, actions, prompts, weights, data.timesteps, data.episode_starts, data.episode_lengths,
+            self.context_len, device=self.device, seed=None if self.seed is None else self.seed + 1,
+        )  # fmt: skip
+
+    # ---- training -------------------------------------------------------------------------------------------
+
+    def pretrain_critic(self, progress_bar: bool = False) -> None:
+        """Pretrain the embedded critic for ``critic_steps`` gradient steps (done once, by the first ``learn``)."""
+        sampler = self._make_transition_sampler()
+        steps = range(self.critic_steps)
+        if progress_bar and self.critic_steps > 0:
+            from tqdm.rich import tqdm
+
+            steps = tqdm(steps, desc="critic", total=self.critic_steps)
+        start = time.time()
+        log_every = max(1, self.critic_steps // 20)
+        for step in steps:
+            logs = self._critic_update(sampler)
+            self._critic_num_timesteps += 1
+            if (step + 1) % log_every == 0 or step + 1 == self.critic_steps:
+                for key, value in logs.items():
+                    self.logger.record(f"critic/{key}", value)
+                self.logger.record("critic/steps", self._critic_num_timesteps)
+                self.logger.record("critic/steps_per_second", (step + 1) / max(time.time() - start, 1e-9))
+                self.logger.dump(step=self._critic_num_timesteps)
+        self.critic_pretrained = True
+        self._segment_sampler = None
+
+    def _update_learning_rate_warmup(self) -> float:
+        base = self.lr_schedule(self._current_progress_remaining)
+        lr = base * min(1.0, (self._n_updates + 1) / max(1, self.warmup_steps))
+        for group in self.policy.optimizer.param_groups:
+            group["lr"] = lr
+        return lr
+
+    def train_step(self) -> dict[str, float]:
+        """One gradient step of the low-level transformer on a batch of relabeled segments."""
+        assert self._segment_sampler is not None
+        self.policy.set_training_mode(True)
+        batch = self._segment_sampler.sample(self.batch_size)
+        pred = self.policy.transformer(batch.prompts, batch.states, batch.actions, batch.timesteps)
+        loss = weighted_regression(pred, batch.actions, batch.weights, batch.masks)
+        lr = self._update_learning_rate_warmup()
+        self.policy.optimizer.zero_grad()
+        loss.backward()
+        th.nn.utils.clip_grad_norm_(self.policy.transformer.parameters(), self.max_grad_norm)
+        self.policy.optimizer.step()
+        self._n_updates += 1
+        return {"actor_loss": loss.item(), "learning_rate": lr}
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        # SB3's version resets the env to collect data; offline there is nothing to collect.
+        self.start_time = time.time_ns()
+        if reset_num_timesteps:
+            self.num_timesteps = 0
+        else:
+            total_timesteps += self.num_timesteps
+        self._total_timesteps = total_timesteps
+        self._num_timesteps_at_start = self.num_timesteps
+        if not self._custom_logger:
+            self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
+        return total_timesteps, self._init_callback(callback, progress_bar)
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        if isinstance(callback, list):
+            callback = CallbackList(callback)
+        if not isinstance(callback, BaseCallback):
+            callback = ConvertCallback(callback)
+        if progress_bar:
+            callback = CallbackList([callback, OfflineProgressBarCallback()])
+        callback.init_callback(self)
+        return callback
+
+    def _dump_logs(self, logs: dict[str, float]) -> None:
+        elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
+        self.logger.record("time/fps", int((self.num_timesteps - self._num_timesteps_at_start) / elapsed))
+        self.logger.record("time/time_elapsed", int(elapsed), exclude="tensorboard")
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        if self.ep_info_buffer:
+            self.logger.record("rollout/ep_rew_mean", safe_mean([ep["r"] for ep in self.ep_info_buffer]))
+        for key, value in logs.items():
+            self.logger.record(f"train/{key}", value)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.dump(step=self.num_timesteps)
+
+    def learn(
+        self: SelfOfflineAlgorithm,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1000,
+        tb_log_name: str = "run",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfOfflineAlgorithm:
+        """
+        Train the low-level transformer for ``total_timesteps`` gradient steps (after the critic pretraining,
+        the first time only).
+
+        :param total_timesteps: gradient steps of the transformer
+        :param callback: callback(s) called after every gradient step
+        :param log_interval: gradient steps between two logger dumps
+        :param tb_log_name: the name of the run for TensorBoard logging
+        :param reset_num_timesteps: whether or not to reset the current timestep number (used in logging)
+        :param progress_bar: display a progress bar using tqdm and rich
+        """
+        self._require_data()
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        callback.on_training_start(locals(), globals())
+        if not self.critic_pretrained:
+            self.pretrain_critic(progress_bar)
+        if self._segment_sampler is None:
+            self._segment_sampler = self._make_segment_sampler()
+        while self.num_timesteps < total_timesteps:
+            logs = self.train_step()
+            self.num_timesteps += 1
+            callback.update_locals(locals())
+            if not callback.on_step():
+                break
+            if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval == 0:
+                self._dump_logs(logs)
+        callback.on_training_end()
+        return self

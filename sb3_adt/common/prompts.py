@@ -1,0 +1,61 @@
+"""The high-level policies pi_h: each one turns a state into the prompt p_t of the low-level transformer."""
+
+from __future__ import annotations
+
+import torch as th
+from torch import nn
+
+from sb3_adt.critics.iql import IQLCritic
+
+
+class HighLevelPolicy(nn.Module):
+    """
+    A prompt source. ``relabel`` gives the prompts that label the dataset's steps for training,
+    ``forward`` the prompt for the current state at prediction.
+    """
+
+    prompt_dim: int = 0
+
+    def relabel(self, states: th.Tensor, actions: th.Tensor, **extra: th.Tensor) -> th.Tensor:
+        """Training prompts for dataset steps, (N, prompt_dim)."""
+        return self(states)
+
+    def forward(self, states: th.Tensor) -> th.Tensor:
+        """Prompt for each (normalized) state at prediction, (n, prompt_dim)."""
+        raise NotImplementedError
+
+
+class NoPrompt(HighLevelPolicy):
+    """No prompt: the transformer sees states and actions only (the paper's "no prompt" ablation)."""
+
+    prompt_dim = 0
+
+    def forward(self, states: th.Tensor) -> th.Tensor:
+        return states.new_zeros(*states.shape[:-1], 0)
+
+
+class ValuePrompt(HighLevelPolicy):
+    """
+    V-ADT's high-level policy: the in-sample optimal value, ``pi_h(s) = V(s) * scale`` (section 3.2.1).
+
+    :param critic: the IQL critic whose V is the prompt
+    :param scale: value prompt scale (paper: 0.001 for MuJoCo, 1.0 otherwise)
+    :param train_prompt: ``"v"`` (the paper: V(s) in training and at prediction) or ``"q"`` (the authors' code:
+        Q(s, a) in training, V(s) at prediction)
+    """
+
+    prompt_dim = 1
+
+    def __init__(self, critic: IQLCritic, scale: float = 1.0, train_prompt: str = "v") -> None:
+        super().__init__()
+        if train_prompt not in ("v", "q"):
+            raise ValueError(f"train_prompt must be 'v' (the paper) or 'q' (the authors' code), got {train_prompt!r}")
+        self.critic, self.scale, self.train_prompt = critic, scale, train_prompt
+
+    def relabel(self, states: th.Tensor, actions: th.Tensor, **extra: th.Tensor) -> th.Tensor:
+        if self.train_prompt == "q":
+            return (self.critic.q_value(states, actions) * self.scale).unsqueeze(-1)
+        return self(states)
+
+    def forward(self, states: th.Tensor) -> th.Tensor:
+        return (self.critic.value(states) * self.scale).unsqueeze(-1)

@@ -1,0 +1,126 @@
+"""The low-level policy: a small causal transformer over ``[prompt ; state]`` and action tokens."""
+
+from __future__ import annotations
+
+import torch as th
+import torch.nn.functional as F
+from torch import nn
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, d_model: int, n_heads: int, dropout: float) -> None:
+        super().__init__()
+        assert d_model % n_heads == 0, "d_model must be divisible by n_heads"
+        self.n_heads = n_heads
+        self.qkv = nn.Linear(d_model, 3 * d_model)
+        self.proj = nn.Linear(d_model, d_model)
+        self.attn_dropout = dropout
+        self.resid_dropout = nn.Dropout(dropout)
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        b, t, d = x.shape
+        q, k, v = self.qkv(x).view(b, t, 3, self.n_heads, d // self.n_heads).permute(2, 0, 3, 1, 4)
+        # SDPA with is_causal is several times faster on CPU than nn.TransformerEncoder at these shapes.
+        y = F.scaled_dot_product_attention(
+            q, k, v, is_causal=True, dropout_p=self.attn_dropout if self.training else 0.0
+        )
+        return self.resid_dropout(self.proj(y.transpose(1, 2).reshape(b, t, d)))
+
+
+class Block(nn.Module):
+    """Pre-LayerNorm transformer block."""
+
+    def __init__(self, d_model: int, n_heads: int, dropout: float) -> None:
+        super().__init__()
+        self.ln1 = nn.LayerNorm(d_model)
+        self.attn = CausalSelfAttention(d_model, n_heads, dropout)
+        self.ln2 = nn.LayerNorm(d_model)
+        self.mlp = nn.Sequential(
+            nn.Linear(d_model, 4 * d_model), nn.GELU(), nn.Linear(4 * d_model, d_model), nn.Dropout(dropout)
+        )
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        x = x + self.attn(self.ln1(x))
+        return x + self.mlp(self.ln2(x))
+
+
+class CausalTransformer(nn.Module):
+    """
+    Causal transformer acting on the trajectory ``(p_0, s_0, a_0, p_1, s_1, a_1, ...)``.
+
+    With ``tokens_per_step=2`` (the paper's choice) each timestep is two tokens, ``Linear([p_t ; s_t])`` and
+    ``Linear(a_t)``; with 3 the prompt gets a token of its own (the DT tokenization, an ablation). Each token adds
+    a learned timestep embedding. The action ``a_t`` is read from the token holding ``s_t``, through ``tanh``.
+
+    :param state_dim: dimension of s_t
+    :param prompt_dim: dimension of p_t (0 for no prompt)
+    :param action_dim: dimension of a_t
+    :param d_model: embedding dimension
+    :param n_layers: number of blocks
+    :param n_heads: attention heads
+    :param context_len: K, the maximum number of timesteps attended to
+    :param max_timestep: size of the timestep embedding table (larger timesteps are clamped)
+    :param dropout: embedding, attention and residual dropout
+    :param tokens_per_step: 2 (``[prompt ; state]``, action) or 3 (prompt, state, action)
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        prompt_dim: int,
+        action_dim: int,
+        d_model: int = 128,
+        n_layers: int = 3,
+        n_heads: int = 1,
+        context_len: int = 20,
+        max_timestep: int = 1000,
+        dropout: float = 0.1,
+        tokens_per_step: int = 2,
+    ) -> None:
+        super().__init__()
+        if tokens_per_step not in (2, 3):
+            raise ValueError(f"tokens_per_step must be 2 or 3, got {tokens_per_step}")
+        if tokens_per_step == 3 and prompt_dim == 0:
+            raise ValueError("tokens_per_step=3 needs a prompt (prompt_dim > 0)")
+        self.state_dim, self.prompt_dim, self.action_dim = state_dim, prompt_dim, action_dim
+        self.context_len, self.max_timestep, self.tokens_per_step = context_len, max_timestep, tokens_per_step
+        if tokens_per_step == 2:
+            self.embed_state = nn.Linear(prompt_dim + state_dim, d_model)
+        else:
+            self.embed_prompt = nn.Linear(prompt_dim, d_model)
+            self.embed_state = nn.Linear(state_dim, d_model)
+        self.embed_action = nn.Linear(action_dim, d_model)
+        self.embed_timestep = nn.Embedding(max_timestep, d_model)
+        self.drop = nn.Dropout(dropout)
+        self.blocks = nn.Sequential(*[Block(d_model, n_heads, dropout) for _ in range(n_layers)])
+        self.ln_f = nn.LayerNorm(d_model)
+        self.action_head = nn.Linear(d_model, action_dim)
+        self.apply(self._init_weights)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        if isinstance(module, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(module.weight, mean=0.0, std=0.02)
+            if isinstance(module, nn.Linear) and module.bias is not None:
+                nn.init.zeros_(module.bias)
+
+    def forward(self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor) -> th.Tensor:
+        """
+        :param prompts: (B, T, prompt_dim)
+        :param states: (B, T, state_dim)
+        :param actions: (B, T, action_dim); a_t is never seen by the prediction of a_t
+        :param timesteps: (B, T) long
+        :return: predicted actions in [-1, 1], (B, T, action_dim)
+        """
+        b, t = states.shape[:2]
+        time = self.embed_timestep(timesteps.clamp(0, self.max_timestep - 1))
+        if self.tokens_per_step == 2:
+            tokens = [self.embed_state(th.cat([prompts, states], dim=-1)) + time]
+        else:
+            tokens = [self.embed_prompt(prompts) + time, self.embed_state(states) + time]
+        tokens.append(self.embed_action(actions) + time)
+        # Interleave per timestep: (B, T, n, d) -> (B, T * n, d).
+        x = th.stack(tokens, dim=2).reshape(b, t * self.tokens_per_step, -1)
+        x = self.ln_f(self.blocks(self.drop(x)))
+        state_tokens = x[:, self.tokens_per_step - 2 :: self.tokens_per_step]
+        return th.tanh(self.action_head(state_tokens))

@@ -1,0 +1,209 @@
+"""
+A tiny task whose best behavior is reachable only by stitching trajectories (the ADT paper's a->b->c / d->b->e).
+
+A point moves in the plane. Starting points ``a`` = (-1, 1) and ``d`` = (-1, -1), a shared middle point
+``b`` = (0, 0), and two ends: ``c`` = (1, 1), which pays a little, and ``e`` = (1, -1), which pays a lot.
+The dataset holds only a->b->c trajectories (low return) and d->b->e trajectories (high return, but they
+start at ``d``). The evaluation env starts at ``a``: no trajectory of the data that starts there does well,
+yet the straight line a->b->e, the first half of one kind of trajectory and the second half of the other,
+earns the high return. Return-conditioned sequence models that only imitate whole trajectories stay at ``c``;
+methods whose prompt comes from a learned value (V-ADT) can stitch at ``b``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import minari
+import numpy as np
+from gymnasium import spaces
+
+from sb3_adt.datasets._writer import check_can_write, evaluate_returns, make_episode_buffer, write_dataset
+
+STITCH_ENV_ID = "sb3_adt/Stitch-v0"
+STITCH_EPISODE_STEPS = 20
+
+POINT_A = np.array([-1.0, 1.0])
+POINT_B = np.array([0.0, 0.0])
+POINT_C = np.array([1.0, 1.0])
+POINT_D = np.array([-1.0, -1.0])
+POINT_E = np.array([1.0, -1.0])
+
+
+class StitchEnv(gym.Env):
+    """
+    Point in the plane with a branching point ``b``; reward 1 per step near ``e``, 0.1 per step near ``c``.
+
+    No terminations: episodes end by the time limit of the registration (20 steps).
+
+    :param start: where episodes start: ``"a"`` (the evaluation start), ``"d"``, or ``"both"`` (each with
+        probability 1/2, the data's start distribution). ``reset(options={"start": ...})`` overrides it.
+    :param step_size: largest move per step along each axis (an action of 1 moves this far)
+    :param start_noise: half-width of the uniform noise on the start position
+    :param goal_radius: distance within which the point is at ``c`` or ``e``
+    :param c_reward: reward per step at ``c`` (``e`` pays 1)
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(
+        self,
+        start: str = "a",
+        step_size: float = 0.25,
+        start_noise: float = 0.05,
+        goal_radius: float = 0.3,
+        c_reward: float = 0.1,
+    ) -> None:
+        super().__init__()
+        if start not in ("a", "d", "both"):
+            raise ValueError(f"start must be 'a', 'd' or 'both', got {start!r}")
+        self.start = start
+        self.step_size = step_size
+        self.start_noise = start_noise
+        self.goal_radius = goal_radius
+        self.c_reward = c_reward
+        self.observation_space = spaces.Box(-1.5, 1.5, shape=(2,), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self._position = POINT_A.copy()
+
+    def _obs(self) -> np.ndarray:
+        return self._position.astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        start = (options or {}).get("start", self.start)
+        if start == "both":
+            start = "a" if self.np_random.random() < 0.5 else "d"
+        if start not in ("a", "d"):
+            raise ValueError(f"start must be 'a', 'd' or 'both', got {start!r}")
+        origin = POINT_A if start == "a" else POINT_D
+        self._position = origin + self.np_random.uniform(-self.start_noise, self.start_noise, size=2)
+        return self._obs(), {"start": start}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self._position = np.clip(self._position + self.step_size * action, -1.5, 1.5)
+        at_e = bool(np.linalg.norm(self._position - POINT_E) <= self.goal_radius)
+        at_c = bool(np.linalg.norm(self._position - POINT_C) <= self.goal_radius)
+        reward = 1.0 if at_e else (self.c_reward if at_c else 0.0)
+        return self._obs(), reward, False, False, {"success": at_e, "at_c": at_c}
+
+
+def register_stitch_env() -> None:
+    """Register ``sb3_adt/Stitch-v0`` with Gymnasium (idempotent)."""
+    if STITCH_ENV_ID not in gym.registry:
+        gym.register(
+            id=STITCH_ENV_ID,
+            entry_point="sb3_adt.datasets.stitch:StitchEnv",
+            max_episode_steps=STITCH_EPISODE_STEPS,
+        )
+
+
+def _towards(position: np.ndarray, target: np.ndarray, step_size: float) -> np.ndarray:
+    # Proportional action that lands on the target instead of oscillating around it.
+    return np.clip((target - position) / step_size, -1.0, 1.0)
+
+
+def stitched_policy(obs: np.ndarray, step_size: float = 0.25) -> np.ndarray:
+    """
+    The optimal behavior from ``a``: first half of an a->b->c trajectory, second half of a d->b->e one.
+
+    Heads for ``b`` until it is reached (x close to 0), then for ``e``. Not in the data.
+
+    :param obs: position (x, y)
+    :param step_size: the env's step size
+    :return: action in [-1, 1]^2
+    """
+    position = np.asarray(obs, dtype=np.float64)
+    target = POINT_B if position[0] < POINT_B[0] - 0.1 else POINT_E
+    return _towards(position, target, step_size).astype(np.float32)
+
+
+def make_stitch_dataset(
+    n_episodes: int = 200,
+    seed: int = 0,
+    dataset_id: str | None = None,
+    overwrite: bool = False,
+    action_noise: float = 0.1,
+    n_ref_episodes: int = 20,
+) -> minari.MinariDataset:
+    """
+    Make the stitching dataset: a->b->c and d->b->e trajectories only, each start with probability 1/2.
+
+    The data env spec is ``sb3_adt/Stitch-v0`` with ``start="both"``; the evaluation env is
+    ``sb3_adt/Stitch-v0`` (start ``a``). Reference scores on the evaluation env: min = random actions,
+    max = :func:`stitched_policy`.
+
+    :param n_episodes: number of episodes (20 steps each)
+    :param seed: seed of the starts and of the action noise; the same seed gives the same data
+    :param dataset_id: Minari id; default ``sb3_adt/stitch-v0``
+    :param overwrite: replace an existing dataset with this id
+    :param action_noise: std of the Gaussian noise on the scripted actions, so that the two kinds of
+        trajectory overlap around ``b``
+    :param n_ref_episodes: episodes averaged by each reference score
+    :return: the dataset
+    """
+    dataset_id = dataset_id or "sb3_adt/stitch-v0"
+    check_can_write(dataset_id, overwrite)
+    register_stitch_env()
+    env = gym.make(STITCH_ENV_ID, start="both")
+    step_size = env.unwrapped.step_size
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for episode in range(n_episodes):
+        obs, info = env.reset(seed=seed if episode == 0 else None)
+        end = POINT_C if info["start"] == "a" else POINT_E
+        passed_b = False
+        observations, actions, rewards = [obs], [], []
+        done, truncated = False, False
+        while not done:
+            position = obs.astype(np.float64)
+            passed_b = passed_b or np.linalg.norm(position - POINT_B) <= 0.15 or position[0] >= POINT_B[0]
+            action = _towards(position, end if passed_b else POINT_B, step_size)
+            action = np.clip(action + action_noise * rng.standard_normal(2), -1.0, 1.0).astype(np.float32)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            observations.append(obs)
+            actions.append(action)
+            rewards.append(reward)
+            done = terminated or truncated
+        n = len(rewards)
+        truncations = np.zeros(n, dtype=bool)
+        truncations[-1] = truncated
+        episodes.append(
+            make_episode_buffer(
+                episode_id=episode,
+                observations=np.stack(observations),
+                actions=np.stack(actions),
+                rewards=np.array(rewards),
+                terminations=np.zeros(n, dtype=bool),
+                truncations=truncations,
+                seed=seed if episode == 0 else None,
+            )
+        )
+
+    eval_env = gym.make(STITCH_ENV_ID)
+    ref_min = evaluate_returns(eval_env, None, n_ref_episodes, seed=seed + 1)
+    ref_max = evaluate_returns(eval_env, stitched_policy, n_ref_episodes, seed=seed + 2)
+    description = (
+        "Stitching task (ADT paper's a->b->c / d->b->e): a->b->c trajectories (0.1 per step at c) and "
+        "d->b->e trajectories (1 per step at e), scripted with Gaussian action noise std "
+        f"{action_noise}; evaluation starts at a, where only stitching reaches e. {n_episodes} episodes of "
+        f"{STITCH_EPISODE_STEPS} steps, truncations only. Reference scores over {n_ref_episodes} episodes: "
+        f"random actions (min), the stitched scripted policy (max). Seed {seed}."
+    )
+    dataset = write_dataset(
+        dataset_id,
+        episodes,
+        env=env,
+        eval_env=eval_env,
+        ref_min_score=float(ref_min.mean()),
+        ref_max_score=float(ref_max.mean()),
+        algorithm_name="scripted a->b->c and d->b->e with action noise",
+        description=description,
+        num_episodes_average_score=n_ref_episodes,
+        overwrite=overwrite,
+    )
+    env.close()
+    eval_env.close()
+    return dataset

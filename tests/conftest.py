@@ -1,0 +1,28 @@
+import os
+
+import pytest
+import torch as th
+
+# Two pytest-xdist workers share the 2 cores; more torch threads per worker only contend (pitfall 16).
+th.set_num_threads(int(os.environ.get("SB3_ADT_TEST_THREADS", "1")))
+
+
+@pytest.fixture(scope="session")
+def minari_root(tmp_path_factory):
+    """A session-wide Minari storage in a temporary folder, so tests never touch the user's datasets."""
+    root = tmp_path_factory.mktemp("minari")
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    yield root
+    if old is None:
+        os.environ.pop("MINARI_DATASETS_PATH", None)
+    else:
+        os.environ["MINARI_DATASETS_PATH"] = old
+
+
+@pytest.fixture(scope="session")
+def pendulum_dataset(minari_root):
+    """A real Minari dataset of 30 Pendulum-v1 episodes (200 steps each) of mixed quality."""
+    from sb3_adt.datasets.pendulum import make_pendulum_dataset
+
+    return make_pendulum_dataset("test/pendulum-mixed-v0", n_episodes=30, seed=0)

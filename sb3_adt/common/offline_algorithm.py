@@ -135,11 +135,6 @@ class OfflineAlgorithm(BaseAlgorithm):
             self.observation_space, self.action_space = data.observation_space, data.action_space
         elif self.env is not None:
             _check_action_space(self.env.action_space, "The env")
-        elif _init_setup_model:
-            raise ValueError(
-                f"{type(self).__name__} needs a dataset: pass dataset='<minari id>' or a minari.MinariDataset "
-                f"(to use a trained model, {type(self).__name__}.load(path) needs none)."
-            )
         if _init_setup_model:
             self._setup_model()
 
@@ -150,6 +145,11 @@ class OfflineAlgorithm(BaseAlgorithm):
         return dict(context_len=self.context_len, max_timestep=getattr(self, "max_timestep", 1000))
 
     def _setup_model(self) -> None:
+        if getattr(self, "observation_space", None) is None:
+            raise ValueError(
+                f"{type(self).__name__} needs a dataset: pass dataset='<minari id>' or a minari.MinariDataset "
+                f"(to use a trained model, {type(self).__name__}.load(path) needs none)."
+            )
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         self.policy = self.policy_class(

@@ -149,6 +149,7 @@ class HierarchicalTransformerPolicy(BasePolicy):
         state: tuple[np.ndarray, ...] | None = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = True,
+        rewards: np.ndarray | None = None,
     ) -> tuple[np.ndarray, TransformerContext]:
         """
         Act on the current observation given the context window in ``state``.
@@ -157,6 +158,8 @@ class HierarchicalTransformerPolicy(BasePolicy):
         :param state: the context returned by the previous call (None at the start)
         :param episode_start: per env, whether ``observation`` starts a new episode (its context is cleared)
         :param deterministic: unused, the low-level policy is deterministic
+        :param rewards: per env, the reward received since the previous call; read only by prompts with
+            ``uses_rewards`` (DT's return-to-go, decremented by it), ignored at an episode start; None counts as 0
         :return: the actions and the new context
         """
         if isinstance(observation, tuple) and len(observation) == 2 and isinstance(observation[1], dict):
@@ -177,6 +180,14 @@ class HierarchicalTransformerPolicy(BasePolicy):
             ctx.lengths[reset] = 0
             ctx.steps[reset] = 0
         rows = np.arange(n)
+        if getattr(self.high_level, "uses_rewards", False):
+            # A return-to-go continues from the env's previous prompt, less the reward received since.
+            going = ctx.lengths > 0
+            received = np.zeros(n, np.float32) if rewards is None else np.asarray(rewards, np.float32).reshape(n)
+            prompt = new_prompt.cpu().numpy()
+            previous = ctx.prompts[rows, np.maximum(ctx.lengths - 1, 0)]
+            prompt[going] = self.high_level.decrement(previous[going], received[going])
+            new_prompt = th.as_tensor(prompt)
         full = ctx.lengths == self.context_len
         # A full window drops its oldest timestep.
         for arr in (ctx.states, ctx.prompts, ctx.actions, ctx.timesteps):

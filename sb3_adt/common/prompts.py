@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch as th
 from torch import nn
 
@@ -59,3 +60,42 @@ class ValuePrompt(HighLevelPolicy):
 
     def forward(self, states: th.Tensor) -> th.Tensor:
         return (self.critic.value(states) * self.scale).unsqueeze(-1)
+
+
+class ReturnToGoPrompt(HighLevelPolicy):
+    """
+    DT's prompt, the return-to-go ``R_t * scale`` (section 2.2 of the paper): in training the dataset's
+    undiscounted return from step ``t`` to the episode end; at prediction the user's ``target_return`` at the
+    first step, then decremented by every reward received (so :meth:`HierarchicalTransformerPolicy.predict
+    <sb3_adt.common.policies.HierarchicalTransformerPolicy.predict>` needs ``rewards``; ``uses_rewards`` says so).
+
+    :param target_return: the desired return of an episode, in reward units (unscaled); a buffer, so that a
+        changed target is saved with the model
+    :param scale: return scale (0.001 for MuJoCo, as in DT and CORL)
+    """
+
+    prompt_dim = 1
+    uses_rewards = True
+
+    def __init__(self, target_return: float, scale: float = 1.0) -> None:
+        super().__init__()
+        self.scale = scale
+        self.register_buffer("target_return", th.tensor(float(target_return)))
+
+    def relabel(self, states: th.Tensor, actions: th.Tensor, **extra: th.Tensor) -> th.Tensor:
+        if "returns_to_go" not in extra:
+            raise ValueError("ReturnToGoPrompt.relabel needs returns_to_go=... (the dataset's returns-to-go)")
+        return (extra["returns_to_go"] * self.scale).unsqueeze(-1).to(states.dtype)
+
+    def forward(self, states: th.Tensor) -> th.Tensor:
+        """The first prompt of an episode, ``target_return * scale``."""
+        return (self.target_return * self.scale).to(states.dtype).expand(*states.shape[:-1], 1).clone()
+
+    def decrement(self, previous: np.ndarray, rewards: np.ndarray) -> np.ndarray:
+        """
+        The next prompt, ``previous - rewards * scale``.
+
+        :param previous: the previous prompts, (n, 1)
+        :param rewards: the rewards received since, (n,)
+        """
+        return (previous - self.scale * np.asarray(rewards, dtype=np.float32).reshape(-1, 1)).astype(np.float32)

@@ -1,0 +1,31 @@
+import pytest
+import torch as th
+
+from sb3_adt.common.transformer import CausalTransformer
+
+
+@pytest.mark.parametrize("tokens_per_step", [2, 3])
+def test_later_tokens_never_change_earlier_actions(tokens_per_step):
+    th.manual_seed(0)
+    model = CausalTransformer(state_dim=3, prompt_dim=1, action_dim=2, d_model=32, n_layers=2, context_len=6,
+                              max_timestep=50, dropout=0.0, tokens_per_step=tokens_per_step).eval()  # fmt: skip
+    prompts, states, actions = th.randn(4, 6, 1), th.randn(4, 6, 3), th.rand(4, 6, 2) * 2 - 1
+    timesteps = th.arange(6).repeat(4, 1)
+    out = model(prompts, states, actions, timesteps)
+    assert out.shape == (4, 6, 2) and out.abs().max() <= 1.0
+    t = 3
+    changed = model(prompts, states.clone().index_fill_(1, th.tensor([t]), 5.0),
+                    actions.clone().index_fill_(1, th.tensor([t]), 0.7), timesteps)  # fmt: skip
+    th.testing.assert_close(changed[:, :t], out[:, :t])
+    assert not th.allclose(changed[:, t], out[:, t])
+    # The action a_t itself is not an input of the prediction of a_t.
+    only_action = model(prompts, states, actions.clone().index_fill_(1, th.tensor([t]), -0.3), timesteps)
+    th.testing.assert_close(only_action[:, : t + 1], out[:, : t + 1])
+    assert not th.allclose(only_action[:, t + 1], out[:, t + 1])
+
+
+def test_bad_tokenization_is_refused():
+    with pytest.raises(ValueError, match="tokens_per_step"):
+        CausalTransformer(3, 1, 2, tokens_per_step=4)
+    with pytest.raises(ValueError, match="needs a prompt"):
+        CausalTransformer(3, 0, 2, tokens_per_step=3)

@@ -1,0 +1,181 @@
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_adt import VADT
+
+SMALL = dict(context_len=5, batch_size=32, warmup_steps=10, critic_steps=50, critic_batch_size=64,
+             reward_scale=0.1, policy_kwargs=dict(d_model=16, n_layers=1), seed=0)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def trained(pendulum_dataset):
+    model = VADT("TransformerPolicy", dataset="test/pendulum-mixed-v0", **SMALL)
+    return model.learn(30)
+
+
+def rollout_actions(model, n_envs=3, steps=12, seed=3):
+    venv = make_vec_env("Pendulum-v1", n_envs=n_envs, seed=seed)
+    obs, state, starts, out = venv.reset(), None, np.ones(n_envs, bool), []
+    for _ in range(steps):
+        action, state = model.predict(obs, state=state, episode_start=starts, deterministic=True)
+        out.append(action)
+        obs, _, dones, _ = venv.step(action)
+        starts = dones
+    return np.stack(out)
+
+
+def test_learn_counts_transformer_steps_and_pretrains_critic_once(trained):
+    assert trained.num_timesteps == 30 and trained.critic_pretrained
+    assert trained._critic_num_timesteps == 50
+    critic = {k: v.clone() for k, v in trained.policy.critic.state_dict().items()}
+    trained.learn(5, reset_num_timesteps=False)
+    assert trained.num_timesteps == 35 and trained._critic_num_timesteps == 50
+    for key, value in trained.policy.critic.state_dict().items():
+        th.testing.assert_close(value, critic[key])
+
+
+def test_predict_shapes_and_bounds(trained):
+    env = gym.make("Pendulum-v1")
+    obs, _ = env.reset(seed=0)
+    action, state = trained.predict(obs)
+    assert action.shape == (1,) and state.lengths.tolist() == [1]
+    assert np.all(np.abs(action) <= 2.0)
+    actions = rollout_actions(trained, n_envs=4, steps=8)
+    assert actions.shape == (8, 4, 1)
+    with pytest.raises(ValueError, match="env.reset"):
+        trained.predict(env.reset(seed=0))
+
+
+def test_context_window_and_episode_start(trained):
+    obs = np.random.default_rng(0).uniform(-1, 1, size=(9, 2, 3)).astype(np.float32)
+    state = None
+    for t in range(9):
+        action, state = trained.predict(obs[t], state=state, episode_start=np.array([t == 0, t in (0, 6)]))
+    assert state.lengths.tolist() == [5, 3] and state.steps.tolist() == [9, 3]
+    # env 1 restarted at t=6: its action equals that of a fresh context fed the same three observations.
+    fresh = None
+    for t in range(6, 9):
+        fresh_action, fresh = trained.predict(obs[t, 1:], state=fresh)
+    np.testing.assert_allclose(action[1], fresh_action[0], rtol=1e-5)
+    # The state the caller holds is never modified in place.
+    before = state.states.copy()
+    trained.predict(obs[0], state=state)
+    np.testing.assert_array_equal(state.states, before)
+
+
+def test_evaluate_policy_with_one_and_four_envs(trained):
+    for n_envs in (1, 4):
+        mean, std = evaluate_policy(trained, make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0), n_eval_episodes=4)
+        assert np.isfinite(mean) and mean < 0
+
+
+def test_save_load_identical_actions_in_a_fresh_process(trained, tmp_path):
+    path = tmp_path / "vadt.zip"
+    trained.save(path)
+    expected = rollout_actions(trained)
+    loaded = VADT.load(path)
+    np.testing.assert_array_equal(rollout_actions(loaded), expected)
+    for key, value in trained.policy.state_dict().items():
+        th.testing.assert_close(loaded.policy.state_dict()[key], value, rtol=0, atol=0)
+    assert loaded.policy.critic.q_optimizer.state_dict()["state"], "critic optimizer state is saved"
+    code = (
+        "import sys, numpy as np; sys.path.insert(0, sys.argv[2]); from test_vadt import rollout_actions; "
+        "from sb3_adt import VADT; np.save(sys.argv[3], rollout_actions(VADT.load(sys.argv[1])))"
+    )
+    subprocess.run([sys.executable, "-c", code, str(path), str(tmp_path.parent.parent), str(tmp_path / "a.npy")],
+                   check=True, cwd=str(__import__("pathlib").Path(__file__).parent))  # fmt: skip
+    np.testing.assert_array_equal(np.load(tmp_path / "a.npy"), expected)
+
+
+def test_load_refuses_a_mismatched_env_and_keeps_the_file(trained, tmp_path):
+    path = tmp_path / "vadt.zip"
+    trained.save(path)
+    size = path.stat().st_size
+    with pytest.raises(ValueError, match="does not match the model"):
+        VADT.load(path, env=make_vec_env("MountainCarContinuous-v0", n_envs=1))
+    assert path.stat().st_size == size
+
+
+def test_loaded_model_needs_a_dataset_to_train_and_never_pretrains_again(trained, tmp_path, pendulum_dataset):
+    path = tmp_path / "vadt.zip"
+    trained.save(path)
+    loaded = VADT.load(path)
+    with pytest.raises(ValueError, match="set_dataset"):
+        loaded.learn(2)
+    loaded = VADT.load(path, dataset="test/pendulum-mixed-v0")
+    loaded.learn(3)
+    assert loaded._critic_num_timesteps == trained._critic_num_timesteps
+
+
+def test_env_with_other_spaces_is_refused(pendulum_dataset):
+    with pytest.raises(ValueError, match="does not match the model/dataset"):
+        VADT(dataset="test/pendulum-mixed-v0", env="MountainCarContinuous-v0", **SMALL)
+
+
+def test_eval_and_checkpoint_callbacks(pendulum_dataset, tmp_path):
+    model = VADT(dataset="test/pendulum-mixed-v0", env="Pendulum-v1", **SMALL)
+    eval_cb = EvalCallback(make_vec_env("Pendulum-v1", n_envs=2, seed=0), n_eval_episodes=2, eval_freq=10,
+                           log_path=str(tmp_path), best_model_save_path=str(tmp_path), verbose=0)  # fmt: skip
+    ckpt = CheckpointCallback(save_freq=15, save_path=str(tmp_path / "ckpt"), name_prefix="vadt")
+    model.learn(30, callback=[eval_cb, ckpt], progress_bar=True)
+    evaluations = np.load(tmp_path / "evaluations.npz")
+    assert evaluations["timesteps"].tolist() == [10, 20, 30]
+    assert (tmp_path / "best_model.zip").exists()
+    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["vadt_15_steps.zip", "vadt_30_steps.zip"]
+    VADT.load(tmp_path / "ckpt" / "vadt_30_steps.zip").predict(np.zeros(3, np.float32))
+
+
+def test_logger_writes_critic_and_train_keys(pendulum_dataset, tmp_path):
+    from stable_baselines3.common.logger import configure
+
+    model = VADT(dataset="test/pendulum-mixed-v0", **SMALL)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(20, log_interval=10)
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    assert {"critic/v_loss", "critic/q_loss", "train/actor_loss", "time/total_timesteps"} <= set(header)
+
+
+@pytest.mark.parametrize("kwargs", [dict(train_prompt="q"), dict(low_level_loss="regression"),
+                                    dict(policy_kwargs=dict(d_model=16, n_layers=1, tokens_per_step=3)),
+                                    dict(policy_kwargs=dict(d_model=16, n_layers=1, prompt="none"))])  # fmt: skip
+def test_variants_train_and_predict(pendulum_dataset, kwargs):
+    model = VADT(dataset="test/pendulum-mixed-v0", **{**SMALL, **kwargs}).learn(5)
+    assert rollout_actions(model, n_envs=2, steps=3).shape == (3, 2, 1)
+
+
+def test_bad_arguments_are_refused(pendulum_dataset):
+    with pytest.raises(ValueError, match="low_level_loss"):
+        VADT(dataset="test/pendulum-mixed-v0", low_level_loss="mse")
+    with pytest.raises(ValueError, match="train_prompt"):
+        VADT(dataset="test/pendulum-mixed-v0", train_prompt="g", **SMALL)
+    with pytest.raises(ValueError, match="needs a dataset"):
+        VADT()
+
+
+def test_vadt_beats_a_random_policy(pendulum_dataset):
+    """The learning signal: a few thousand gradient steps on mixed-quality data beat random actions clearly."""
+    th.manual_seed(0)
+    model = VADT(dataset="test/pendulum-mixed-v0", context_len=10, batch_size=64, warmup_steps=100, learning_rate=3e-4,
+                 critic_steps=3000, reward_scale=0.1, policy_kwargs=dict(d_model=64, n_layers=2), seed=0)  # fmt: skip
+    model.learn(1200)
+    venv = make_vec_env("Pendulum-v1", n_envs=4, seed=123)
+    vadt_score, _ = evaluate_policy(model, venv, n_eval_episodes=8)
+    rng = np.random.default_rng(0)
+    random_returns = []
+    env = gym.make("Pendulum-v1")
+    for i in range(8):
+        env.reset(seed=123 + i)
+        ret, done = 0.0, False
+        while not done:
+            _, r, term, trunc, _ = env.step(rng.uniform(-2, 2, size=1))
+            ret, done = ret + r, term or trunc
+        random_returns.append(ret)
+    assert vadt_score > np.mean(random_returns) + 400, (vadt_score, np.mean(random_returns))

@@ -263,7 +263,9 @@ def train_behavior_policy(
     :param env: short name or Gymnasium id
     :param target_return: stop at the first evaluation whose mean return reaches it
     :param save_path: where to save the model (``.zip``)
-    :param replay_path: where to save the replay buffer (``.npz``, the ``medium-replay`` format); None skips it
+    :param replay_path: where to save the replay buffer (``.npz``, the ``medium-replay`` format); None skips it.
+        SB3 stops training before it stores the transition of the stopping step, so the buffer ends one
+        transition short of the steps trained, inside an episode (it becomes a truncation)
     :param max_steps: give up after this many environment steps
     :param eval_freq: evaluate every this many steps
     :param n_eval_episodes: episodes per evaluation
@@ -293,6 +295,7 @@ def train_behavior_policy(
     save_path = Path(save_path)
     model.save(save_path)
     if replay_path is not None:
+        Path(replay_path).parent.mkdir(parents=True, exist_ok=True)
         buffer = model.replay_buffer
         size = buffer.buffer_size if buffer.full else buffer.pos
         # A full circular buffer starts at pos; unroll it into collection order.
@@ -330,6 +333,7 @@ def make_mujoco_dataset(
     n_ref_episodes: int = 10,
     behavior_dir: str | Path | None = None,
     train_target_return: float | None = None,
+    train_kwargs: dict[str, Any] | None = None,
     progress: bool = False,
 ) -> minari.MinariDataset:
     """
@@ -355,9 +359,11 @@ def make_mujoco_dataset(
     :param ref_max_score: expert return; measured with ``expert_policy`` when None
     :param n_ref_episodes: episodes averaged by each measured reference score
     :param behavior_dir: where default policies are looked up, default :data:`DEFAULT_BEHAVIOR_DIR`; also
-        where a policy trained by ``train_target_return`` is saved (default ``./sb3_adt_behavior``)
+        where a policy trained by ``train_target_return`` is saved and found again (default
+        ``./sb3_adt_behavior``), as ``<env>-sac-target<return>-seed<seed>.zip`` and ``...-replay.npz``
     :param train_target_return: when no medium policy is given or found, train one with SAC to this return
         (slow, see :func:`train_behavior_policy`); its replay buffer then serves ``medium-replay``
+    :param train_kwargs: more keyword arguments of :func:`train_behavior_policy` (``max_steps``, ``eval_freq``...)
     :param progress: show progress bars
     :return: the dataset
     """
@@ -387,11 +393,14 @@ def make_mujoco_dataset(
                 "or pass train_target_return (CLI: --train-target) to train one with SAC (slow)."
             )
         trained_dir = Path(behavior_dir) if behavior_dir is not None else Path("sb3_adt_behavior")
-        trained_dir.mkdir(parents=True, exist_ok=True)
-        replay = trained_dir / f"{env_name}-medium-replay-seed{seed}.npz"
-        policy = train_behavior_policy(
-            env_id, train_target_return, trained_dir / f"{env_name}-medium-sac-seed{seed}.zip", replay, seed=seed
-        )
+        stem = f"{env_name}-sac-target{train_target_return:g}-seed{seed}"
+        replay = trained_dir / f"{stem}-replay.npz"
+        policy = trained_dir / f"{stem}.zip"
+        # Training takes long: a policy trained earlier with the same target and seed is reused.
+        if not (policy.is_file() and replay.is_file()):
+            policy = train_behavior_policy(
+                env_id, train_target_return, policy, replay, seed=seed, progress=progress, **(train_kwargs or {})
+            )
     if level in ("expert", "medium-expert") and expert_policy is None:
         raise FileNotFoundError(f"No expert policy (--expert-policy) for {env_id} was given or found.")
     if ref_max_score is None and expert_policy is None:
@@ -429,8 +438,9 @@ def make_mujoco_dataset(
         )
 
     sampling = "deterministic actions" if deterministic else "sampled actions"
+    how = "" if level == "medium-replay" else f" ({sampling}, extra Gaussian action noise std {action_noise})"
     description = (
-        f"{env_id} {level}: {' + '.join(sources)} ({sampling}, extra Gaussian action noise std {action_noise}). "
+        f"{env_id} {level}: {' + '.join(sources)}{how}. "
         f"Reference scores on {eval_env.spec.id} (time limit {eval_env.spec.max_episode_steps}): random actions "
         f"(min) and the deterministic expert policy (max), over {n_ref_episodes} episodes unless given. Seed {seed}."
     )

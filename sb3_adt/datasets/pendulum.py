@@ -80,6 +80,7 @@ def make_pendulum_dataset(
         dataset_id=dataset_id,
         buffer=buffers,
         env="Pendulum-v1",
+        eval_env="Pendulum-v1",
         algorithm_name="swing-up controller with per-episode Gaussian action noise",
         author="sb3_adt",
         author_email="sb3_adt@users.noreply.github.com",

@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> float:
     parser.add_argument("--critic-steps", type=int, default=10_000, help="IQL critic pretraining steps")
     parser.add_argument("--steps", type=int, default=6_000, help="transformer gradient steps")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (one is steadier on a busy machine)")
     parser.add_argument("--out", default="runs", help="folder of the saved model (a new subfolder per run)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)

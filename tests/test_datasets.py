@@ -20,15 +20,15 @@ from sb3_adt.datasets import (
     stitched_policy,
 )
 from sb3_adt.datasets.__main__ import main
-from sb3_adt.datasets.mujoco import DEFAULT_BEHAVIOR_DIR
 from sb3_adt.datasets.stitch import POINT_A, POINT_B, POINT_D, POINT_E
 
 torch.set_num_threads(1)
 
-HOPPER_MEDIUM = DEFAULT_BEHAVIOR_DIR / "hopper-medium-sac.zip"
-HOPPER_EXPERT = DEFAULT_BEHAVIOR_DIR / "hopper-expert-sac.zip"
-HOPPER_REPLAY = DEFAULT_BEHAVIOR_DIR / "hopper-medium-replay.npz"
-WALKER_EXPERT = DEFAULT_BEHAVIOR_DIR / "walker2d-expert-sac.zip"
+SHARED_BEHAVIOR = Path(__file__).resolve().parents[2] / "shared" / "behavior"
+HOPPER_MEDIUM = SHARED_BEHAVIOR / "hopper-medium-sac.zip"
+HOPPER_EXPERT = SHARED_BEHAVIOR / "hopper-expert-sac.zip"
+HOPPER_REPLAY = SHARED_BEHAVIOR / "hopper-medium-replay.npz"
+WALKER_EXPERT = SHARED_BEHAVIOR / "walker2d-expert-sac.zip"
 needs_hopper = pytest.mark.skipif(
     not (HOPPER_MEDIUM.is_file() and HOPPER_EXPERT.is_file()), reason="shared Hopper behavior policies not present"
 )
@@ -166,7 +166,13 @@ def test_pointmaze_truncate_on_success_and_dense(minari_dir: Path) -> None:
 
 @needs_hopper
 def test_mujoco_medium_dataset(minari_dir: Path) -> None:
-    kwargs = {"n_episodes": 2, "max_episode_steps": 100, "n_ref_episodes": 1, "seed": 5}
+    kwargs = {
+        "n_episodes": 2,
+        "max_episode_steps": 100,
+        "n_ref_episodes": 1,
+        "seed": 5,
+        "behavior_dir": SHARED_BEHAVIOR,
+    }
     dataset = make_mujoco_dataset("hopper", "medium", **kwargs)
     assert minari.load_dataset("sb3_adt/hopper-medium-v0").total_steps == dataset.total_steps
     assert dataset.observation_space.shape == (11,) and dataset.action_space.shape == (3,)
@@ -187,7 +193,13 @@ def test_mujoco_medium_dataset(minari_dir: Path) -> None:
 
 @needs_hopper
 def test_mujoco_medium_expert_is_medium_plus_expert(minari_dir: Path) -> None:
-    kwargs = {"n_episodes": 1, "max_episode_steps": 60, "ref_min_score": 0.0, "ref_max_score": 3000.0}
+    kwargs = {
+        "n_episodes": 1,
+        "max_episode_steps": 60,
+        "ref_min_score": 0.0,
+        "ref_max_score": 3000.0,
+        "behavior_dir": SHARED_BEHAVIOR,
+    }
     medium = make_mujoco_dataset("hopper", "medium", action_noise=0.1, **kwargs)
     expert = make_mujoco_dataset("hopper", "expert", action_noise=0.1, **kwargs)
     mixed = make_mujoco_dataset("hopper", "medium-expert", action_noise=0.1, **kwargs)
@@ -205,7 +217,13 @@ def test_mujoco_medium_expert_is_medium_plus_expert(minari_dir: Path) -> None:
 def test_mujoco_old_expert_zip_loads(minari_dir: Path) -> None:
     # The rl-zoo3 zips were saved by an older SB3 with older spaces (behavior README).
     dataset = make_mujoco_dataset(
-        "walker2d", "expert", n_episodes=1, max_episode_steps=50, n_ref_episodes=1, deterministic=True
+        "walker2d",
+        "expert",
+        n_episodes=1,
+        max_episode_steps=50,
+        n_ref_episodes=1,
+        deterministic=True,
+        behavior_dir=SHARED_BEHAVIOR,
     )
     assert dataset.observation_space.shape == (17,)
     assert dataset.recover_environment().spec.id == "Walker2d-v5"
@@ -250,7 +268,9 @@ def test_mujoco_medium_replay_from_buffer(minari_dir: Path, tmp_path: Path) -> N
 
 @pytest.mark.skipif(not (HOPPER_REPLAY.is_file() and HOPPER_EXPERT.is_file()), reason="shared buffer not present")
 def test_mujoco_medium_replay_shared_buffer(minari_dir: Path) -> None:
-    dataset = make_mujoco_dataset("hopper", "medium-replay", ref_min_score=0.0, ref_max_score=3000.0)
+    dataset = make_mujoco_dataset(
+        "hopper", "medium-replay", ref_min_score=0.0, ref_max_score=3000.0, behavior_dir=SHARED_BEHAVIOR
+    )
     assert dataset.total_steps == 120_000
     terminations = sum(int(ep.terminations.sum()) for ep in episodes_of(dataset))
     assert terminations == 1134  # the behavior README's count; the unfinished tail is one more episode

@@ -36,8 +36,9 @@ MUJOCO_ENVS: dict[str, str] = {
     "halfcheetah": "HalfCheetah-v5",
 }
 LEVELS = ("medium", "expert", "medium-replay", "medium-expert")
-#: Where the behavior policies of these machines live (see its README); defaults are looked up there.
-DEFAULT_BEHAVIOR_DIR = Path("/work/shared/behavior")
+#: Where default behavior policies are looked up, relative to the working directory: the team's shared folder
+#: beside a checkout (``../shared/behavior``, see its README). Pass ``behavior_dir`` or explicit paths elsewhere.
+DEFAULT_BEHAVIOR_DIR = Path("../shared/behavior")
 DEFAULT_N_EPISODES = 200
 
 

@@ -70,6 +70,9 @@ def main() -> None:
     sampler = model._segment_sampler
     sample_ms = 1000 * median_time(lambda: sampler.sample(args.batch_size), 50)
     step_s = median_time(model.train_step, args.steps)
+    model.bf16 = True
+    bf16_s = median_time(model.train_step, args.steps)
+    model.bf16 = False
 
     policy = model.policy
     ref = EncoderReference(policy.state_dim + 1, policy.action_dim, 128, 3, args.context_len)
@@ -87,8 +90,10 @@ def main() -> None:
     print(f"configuration: d_model 128, 3 layers, 1 head, context {args.context_len}, batch {args.batch_size}, "
           f"{args.threads} threads, torch {th.__version__}")  # fmt: skip
     print(f"segment sampler: {sample_ms:.2f} ms per batch (median of 50)")
-    print(f"V-ADT actor:     {1000 * step_s:.0f} ms per gradient step = {1 / step_s:.2f} steps/s (median of {args.steps})")
-    print(f"reference nn.TransformerEncoder: {1000 * ref_s:.0f} ms per step; speed-up {ref_s / step_s:.2f}x")
+    print(f"V-ADT actor: {1000 * step_s:.0f} ms per gradient step = {1 / step_s:.2f} steps/s (median of {args.steps})")
+    print(f"V-ADT actor, bf16=True: {1000 * bf16_s:.0f} ms per gradient step = {1 / bf16_s:.2f} steps/s "
+          f"({step_s / bf16_s:.2f}x fp32)")  # fmt: skip
+    print(f"reference nn.TransformerEncoder: {1000 * ref_s:.0f} ms per step; speed-up {ref_s / step_s:.2f}x (fp32)")
 
 
 if __name__ == "__main__":

@@ -143,7 +143,7 @@ def test_logger_writes_critic_and_train_keys(pendulum_dataset, tmp_path):
     assert {"critic/v_loss", "critic/q_loss", "train/actor_loss", "time/total_timesteps"} <= set(header)
 
 
-@pytest.mark.parametrize("kwargs", [dict(train_prompt="q"), dict(low_level_loss="regression"),
+@pytest.mark.parametrize("kwargs", [dict(train_prompt="q"), dict(low_level_loss="regression"), dict(bf16=True),
                                     dict(policy_kwargs=dict(d_model=16, n_layers=1, tokens_per_step=3)),
                                     dict(policy_kwargs=dict(d_model=16, n_layers=1, prompt="none"))])  # fmt: skip
 def test_variants_train_and_predict(pendulum_dataset, kwargs):

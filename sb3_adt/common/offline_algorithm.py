@@ -60,6 +60,8 @@ class OfflineAlgorithm(BaseAlgorithm):
     :param context_len: K, timesteps per segment
     :param warmup_steps: linear learning-rate warm-up of the transformer
     :param max_grad_norm: gradient clipping of the transformer
+    :param bf16: run the transformer's training forward pass under bfloat16 autocast (about 1.5x faster on CPUs
+        with AMX or AVX-512 BF16, slower on others; weights and optimizer stay fp32)
     :param critic_steps: gradient steps of the critic pretraining
     :param critic_batch_size: critic minibatch size (transitions)
     :param reward_scale: critic rewards are ``reward * reward_scale + reward_shift``
@@ -85,6 +87,7 @@ class OfflineAlgorithm(BaseAlgorithm):
         context_len: int = 20,
         warmup_steps: int = 10_000,
         max_grad_norm: float = 0.25,
+        bf16: bool = False,
         critic_steps: int = 1_000_000,
         critic_batch_size: int = 256,
         reward_scale: float = 1.0,
@@ -120,6 +123,7 @@ class OfflineAlgorithm(BaseAlgorithm):
         self.context_len = context_len
         self.warmup_steps = warmup_steps
         self.max_grad_norm = max_grad_norm
+        self.bf16 = bf16
         self.critic_steps = critic_steps
         self.critic_batch_size = critic_batch_size
         self.reward_scale = reward_scale
@@ -317,8 +321,9 @@ class OfflineAlgorithm(BaseAlgorithm):
         assert self._segment_sampler is not None
         self.policy.set_training_mode(True)
         batch = self._segment_sampler.sample(self.batch_size)
-        pred = self.policy.transformer(batch.prompts, batch.states, batch.actions, batch.timesteps)
-        loss = weighted_regression(pred, batch.actions, batch.weights, batch.masks)
+        with th.autocast(device_type=self.device.type, dtype=th.bfloat16, enabled=self.bf16):
+            pred = self.policy.transformer(batch.prompts, batch.states, batch.actions, batch.timesteps)
+        loss = weighted_regression(pred.float(), batch.actions, batch.weights, batch.masks)
         lr = self._update_learning_rate_warmup()
         self.policy.optimizer.zero_grad()
         loss.backward()

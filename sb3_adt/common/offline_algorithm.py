@@ -396,11 +396,12 @@ class OfflineAlgorithm(BaseAlgorithm):
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
-        callback.on_training_start(locals(), globals())
         if not self.critic_pretrained:
             self.pretrain_critic(progress_bar)
         if self._segment_sampler is None:
             self._segment_sampler = self._make_segment_sampler()
+        # Callbacks start after the critic so that the progress bar and timers measure the transformer alone.
+        callback.on_training_start(locals(), globals())
         while self.num_timesteps < total_timesteps:
             logs = self.train_step()
             self.num_timesteps += 1

@@ -289,6 +289,8 @@ class OfflineAlgorithm(BaseAlgorithm):
 
     def pretrain_critic(self, progress_bar: bool = False) -> None:
         """Pretrain the embedded critic for ``critic_steps`` gradient steps (done once, by the first ``learn``)."""
+        if getattr(self, "_logger", None) is None:
+            self._logger = configure_logger(self.verbose, self.tensorboard_log, "critic")
         sampler = self._make_transition_sampler()
         steps = range(self.critic_steps)
         if progress_bar and self.critic_steps > 0:

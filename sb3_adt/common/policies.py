@@ -89,7 +89,7 @@ class HierarchicalTransformerPolicy(BasePolicy):
         )
         self._arch = dict(
             d_model=d_model, n_layers=n_layers, n_heads=n_heads, context_len=context_len, max_timestep=max_timestep,
-            dropout=dropout, tokens_per_step=tokens_per_step, weight_decay=weight_decay,
+            dropout=dropout, tokens_per_step=tokens_per_step, weight_decay=weight_decay, critic_kwargs=critic_kwargs,
         )  # fmt: skip
         self.optimizer = optimizer_class(self.transformer.parameters(), lr=lr_schedule(1), weight_decay=weight_decay)
 
@@ -113,6 +113,14 @@ class HierarchicalTransformerPolicy(BasePolicy):
     def normalize(self, states: th.Tensor) -> th.Tensor:
         return (states - self.state_mean) / self.state_std
 
+    def observation_prompt(self, obs: PyTorchObs, states: th.Tensor) -> th.Tensor:
+        """
+        Prompt p_t at prediction for a batch of observations; ``states`` is their normalized flat state. A high-level
+        policy that needs more of the observation than the state (G-ADT's goal-space subgoal needs the achieved
+        goal) overrides this.
+        """
+        return self.high_level(states)
+
     def obs_to_state(self, obs: PyTorchObs) -> th.Tensor:
         """Normalized flat state of a batch of observations."""
         if is_goal_space(self.observation_space):
@@ -124,7 +132,7 @@ class HierarchicalTransformerPolicy(BasePolicy):
     def forward(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
         """Action for a single-step context (no history); sequential control goes through :meth:`predict`."""
         states = self.obs_to_state(obs)[:, None]
-        prompts = self.high_level(states)
+        prompts = self.observation_prompt(obs, states[:, 0])[:, None]
         zeros = states.new_zeros(*states.shape[:2], self.action_dim)
         timesteps = th.zeros(states.shape[:2], dtype=th.long, device=states.device)
         return self.transformer(prompts, states, zeros, timesteps)[:, -1]
@@ -170,7 +178,7 @@ class HierarchicalTransformerPolicy(BasePolicy):
         obs_tensor, vectorized = self.obs_to_tensor(observation)
         with th.no_grad():
             new_state = self.obs_to_state(obs_tensor)
-            new_prompt = self.high_level(new_state)
+            new_prompt = self.observation_prompt(obs_tensor, new_state)
         n = new_state.shape[0]
         ctx = self.initial_context(n) if state is None else TransformerContext(*(np.array(x) for x in state))
         if ctx.lengths.shape[0] != n:

@@ -6,6 +6,7 @@ import numpy as np
 import torch as th
 from torch import nn
 
+from sb3_adt.critics.hiql import HIQLCritic
 from sb3_adt.critics.iql import IQLCritic
 
 
@@ -99,3 +100,49 @@ class ReturnToGoPrompt(HighLevelPolicy):
         :param rewards: the rewards received since, (n,)
         """
         return (previous - self.scale * np.asarray(rewards, dtype=np.float32).reshape(-1, 1)).astype(np.float32)
+
+
+class SubgoalPrompt(HighLevelPolicy):
+    """
+    G-ADT's high-level policy: the subgoal ``pi_h(s) = s + jump(s, g)`` from the embedded HIQL critic (3.2.2).
+
+    The low-level transformer sees ``[subgoal ; state]`` tokens. In training the prompt of step t is the
+    hindsight subgoal, the state ``way_steps`` ahead in the same episode; at prediction it is the current point
+    plus the high-level policy's k-step jump towards the episode's ``desired_goal``, recomputed at every step
+    (HIQL queries both levels at every step, pitfall 5). States arrive normalized, ``[observation ; desired_goal]``.
+
+    :param critic: the HIQL critic whose high-level policy gives the jump
+    :param observation_dim: dimension of the observation part of the state
+    :param prompt_space: ``"observation"`` (the subgoal is a whole observation, as in the paper and HIQL) or
+        ``"goal"`` (the subgoal is an achieved-goal point, the Waypoint Transformer's choice)
+    :param goal_dim: dimension of the goal space
+    """
+
+    def __init__(
+        self, critic: HIQLCritic, observation_dim: int, goal_dim: int, prompt_space: str = "observation"
+    ) -> None:
+        super().__init__()
+        if prompt_space not in ("observation", "goal"):
+            raise ValueError(f"prompt_space must be 'observation' or 'goal', got {prompt_space!r}")
+        self.critic, self.observation_dim, self.prompt_space = critic, observation_dim, prompt_space
+        self.prompt_dim = observation_dim if prompt_space == "observation" else goal_dim
+
+    def relabel(self, states: th.Tensor, actions: th.Tensor, **extra: th.Tensor) -> th.Tensor:
+        """The training prompts are the hindsight subgoals themselves, passed as ``subgoals``."""
+        return extra["subgoals"]
+
+    def forward(
+        self, states: th.Tensor, goals: th.Tensor | None = None, achieved_goals: th.Tensor | None = None
+    ) -> th.Tensor:
+        """
+        :param states: normalized ``[observation ; desired_goal]``, (..., state_dim)
+        :param goals: the desired goals, normalized as the critic's goals, (..., goal_dim)
+        :param achieved_goals: the achieved goals, normalized as ``goals``; needed when ``prompt_space="goal"``
+        :return: the subgoal prompt, (..., prompt_dim)
+        """
+        # The critic's goals are normalized with goal-space statistics, not those of the state's desired_goal part.
+        if goals is None or (self.prompt_space == "goal" and achieved_goals is None):
+            raise ValueError("The subgoal prompt needs the normalized desired goal (and, in the goal space, achieved).")
+        observations = states[..., : self.observation_dim]
+        here = observations if self.prompt_space == "observation" else achieved_goals
+        return here + self.critic.subgoal_jump(observations, goals)

@@ -131,3 +131,136 @@ class SegmentSampler:
             masks=masks,
             indices=rows,
         )
+
+
+class GoalBatch(NamedTuple):
+    """A goal-relabeled batch for the HIQL critic; every tensor is normalized with the shared statistics."""
+
+    observations: th.Tensor  # (B, obs_dim) s_t
+    next_observations: th.Tensor  # (B, obs_dim) s_{t+1}
+    goals: th.Tensor  # (B, goal_dim) g, in the goal space
+    rewards: th.Tensor  # (B,) success - 1
+    masks: th.Tensor  # (B,) 1 - success
+    subgoal_observations: th.Tensor  # (B, obs_dim) s_{t+k}, the hindsight subgoal
+    subgoal_targets: th.Tensor  # (B, prompt_dim) the k-step jump s_{t+k} - s_t, in the prompt space
+
+
+def episode_last_rows(episode_starts: np.ndarray, episode_lengths: np.ndarray) -> np.ndarray:
+    """For every dataset row, the last row of its episode, (N,)."""
+    episode_starts, episode_lengths = np.asarray(episode_starts), np.asarray(episode_lengths)
+    return np.repeat(episode_starts + episode_lengths - 1, episode_lengths).astype(np.int64)
+
+
+def hindsight_subgoal_rows(rows: np.ndarray, last_rows: np.ndarray, way_steps: int) -> np.ndarray:
+    """
+    The row ``k = way_steps`` steps ahead of each row in the same episode, clamped at the episode's last row.
+
+    :param rows: dataset rows t
+    :param last_rows: last row of the episode of every dataset row (:func:`episode_last_rows`)
+    :param way_steps: k
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    return np.minimum(rows + way_steps, last_rows[rows])
+
+
+class GoalSampler:
+    """
+    HIQL's goal relabeling: transitions with a goal, its success reward and mask, and the hindsight subgoal.
+
+    For a uniformly drawn row t the goal is, with probability ``p_curr``, the goal-space point of t itself, with
+    ``p_traj`` the one of a future step of the same episode at a geometric offset (``P(offset = j) = (1 - gamma)
+    gamma^(j - 1)``, j >= 1, clamped at the episode end), and with ``p_random`` the one of a uniformly random
+    dataset row. The goal counts as reached at t when the achieved goal of t lies within ``goal_radius`` of it
+    (PointMaze and AntMaze use 0.45, pitfall 12): ``reward = success - 1`` and ``mask = 1 - success``, so that
+    V(s, g) is minus the discounted number of steps to reach g and 0 at g. Success is measured at s_t (HIQL's
+    convention), not on the dataset's rewards or terminals, which do not describe relabeled goals (pitfall 6).
+
+    :param observations: normalized observations s_t (the value's state, without the episode's goal), (N, obs_dim)
+    :param next_observations: normalized s_{t+1}, (N, obs_dim)
+    :param goals: normalized goal-space point of every row (its achieved goal), (N, goal_dim)
+    :param achieved_goals: raw achieved goals, for the success distance, (N, goal_dim)
+    :param subgoal_points: normalized prompt-space point of every row (the observation, or the achieved goal),
+        (N, prompt_dim)
+    :param episode_starts: first row of each episode, (E,)
+    :param episode_lengths: length of each episode, (E,)
+    :param way_steps: k, the steps between a state and its hindsight subgoal
+    :param p_curr: probability of the current step as goal
+    :param p_traj: probability of a geometric-future step of the same episode as goal
+    :param p_random: probability of a uniformly random dataset step as goal
+    :param gamma: discount of the geometric offset
+    :param goal_radius: distance within which a goal counts as reached
+    :param device: torch device of the batches
+    :param seed: seed of the sampler's own generator
+    """
+
+    CURRENT, TRAJECTORY, RANDOM = 0, 1, 2
+
+    def __init__(
+        self,
+        observations: th.Tensor | np.ndarray,
+        next_observations: th.Tensor | np.ndarray,
+        goals: th.Tensor | np.ndarray,
+        achieved_goals: np.ndarray,
+        subgoal_points: th.Tensor | np.ndarray,
+        episode_starts: np.ndarray,
+        episode_lengths: np.ndarray,
+        way_steps: int,
+        p_curr: float = 0.2,
+        p_traj: float = 0.5,
+        p_random: float = 0.3,
+        gamma: float = 0.99,
+        goal_radius: float = 0.45,
+        device: th.device | str = "cpu",
+        seed: int | None = None,
+    ) -> None:
+        probs = np.array([p_curr, p_traj, p_random], dtype=np.float64)
+        if np.any(probs < 0) or abs(probs.sum() - 1.0) > 1e-6:
+            raise ValueError(f"p_curr, p_traj and p_random must be non-negative and sum to 1, got {probs.tolist()}")
+        if not 0.0 < gamma < 1.0:
+            raise ValueError(f"gamma must be in (0, 1) for the geometric goal offset, got {gamma}")
+        if way_steps < 1:
+            raise ValueError(f"way_steps must be at least 1, got {way_steps}")
+        to = lambda x: th.as_tensor(x, dtype=th.float32, device=device)  # noqa: E731
+        self.observations, self.next_observations = to(observations), to(next_observations)
+        self.goals, self.subgoal_points = to(goals), to(subgoal_points)
+        self.achieved_goals = to(achieved_goals)
+        self.last_rows = episode_last_rows(episode_starts, episode_lengths)
+        self.n = len(self.last_rows)
+        self.way_steps, self.gamma, self.goal_radius = way_steps, gamma, goal_radius
+        self.cum_probs = np.cumsum(probs)
+        self.device = device
+        self.rng = np.random.default_rng(seed)
+
+    def sample_goals(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Goal rows for the rows ``rows``, and their kind (``CURRENT``, ``TRAJECTORY`` or ``RANDOM``).
+
+        :param rows: dataset rows t
+        :return: the goal rows and the kinds, both (n,)
+        """
+        rows = np.asarray(rows, dtype=np.int64)
+        kinds = np.searchsorted(self.cum_probs, self.rng.random(len(rows)), side="right")
+        # Rounding can leave the last cumulative probability a hair under 1.
+        kinds = np.minimum(kinds, self.RANDOM)
+        future = np.minimum(rows + self.rng.geometric(1.0 - self.gamma, size=len(rows)), self.last_rows[rows])
+        random = self.rng.integers(0, self.n, size=len(rows))
+        goal_rows = np.where(kinds == self.CURRENT, rows, np.where(kinds == self.TRAJECTORY, future, random))
+        return goal_rows, kinds
+
+    def sample(self, batch_size: int) -> GoalBatch:
+        rows = self.rng.integers(0, self.n, size=batch_size)
+        goal_rows, _ = self.sample_goals(rows)
+        sub_rows = hindsight_subgoal_rows(rows, self.last_rows, self.way_steps)
+        t = lambda x: th.as_tensor(x, device=self.device)  # noqa: E731
+        rows_t, goal_t, sub_t = t(rows), t(goal_rows), t(sub_rows)
+        distance = th.linalg.vector_norm(self.achieved_goals[rows_t] - self.achieved_goals[goal_t], dim=-1)
+        success = (distance <= self.goal_radius).float()
+        return GoalBatch(
+            observations=self.observations[rows_t],
+            next_observations=self.next_observations[rows_t],
+            goals=self.goals[goal_t],
+            rewards=success - 1.0,
+            masks=1.0 - success,
+            subgoal_observations=self.observations[sub_t],
+            subgoal_targets=self.subgoal_points[sub_t] - self.subgoal_points[rows_t],
+        )

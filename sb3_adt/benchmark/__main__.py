@@ -1,0 +1,69 @@
+"""Command line of the benchmark runner: ``python -m sb3_adt.benchmark --help``."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from sb3_adt.benchmark.suites import ALGORITHMS, SUITES
+
+    suites = "; ".join(
+        f"{name}: {len(s.datasets)} datasets, {s.steps} steps, {s.seeds} seed(s), {s.description}"
+        for name, s in SUITES.items()
+    )
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_adt.benchmark",
+        description="Run (algorithm, dataset, seed) grids with one budget through Ray; write the table and plots. "
+        f"Suites: {suites}.",
+    )
+    parser.add_argument("--suite", choices=sorted(SUITES), default="smoke")
+    parser.add_argument("--algos", nargs="+", default=None, help=f"default: the suite's; known: {sorted(ALGORITHMS)}")
+    parser.add_argument("--datasets", nargs="+", default=None, help="dataset names of the suite (default: all)")
+    parser.add_argument("--seeds", type=int, default=None, help="number of seeds (default: the suite's)")
+    parser.add_argument("--out", default=None, help="output folder (default: benchmark_results/<suite>)")
+    parser.add_argument(
+        "--ray-address", default=None, help="a running Ray cluster ('auto' after `ray start --head`); default: local"
+    )
+    parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray instance (default: all)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run (default 1)")
+    parser.add_argument(
+        "--minari-root", default=None, help="Minari storage of the benchmark's datasets (sets MINARI_DATASETS_PATH)"
+    )
+    parser.add_argument("--verbose", type=int, default=0, help="1: print every run's SB3 logger output")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--list", action="store_true", help="print the suites and algorithms and exit")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.minari_root:
+        os.environ["MINARI_DATASETS_PATH"] = os.path.abspath(args.minari_root)
+    from sb3_adt.benchmark.runner import run_benchmark
+    from sb3_adt.benchmark.suites import ALGORITHMS, SUITES
+
+    if args.list:
+        for name, suite in SUITES.items():
+            print(f"{name}: {suite.description}\n  datasets: {', '.join(suite.datasets)}\n"
+                  f"  algorithms: {', '.join(suite.algorithms)}\n  steps {suite.steps}, critic steps "
+                  f"{suite.critic_steps}, eval every {suite.eval_freq} x {suite.n_eval_episodes} episodes")  # fmt: skip
+        for name, spec in ALGORITHMS.items():
+            print(f"{name}: {spec.description}")
+        return 0
+    results = run_benchmark(
+        args.suite, args.algos, args.datasets, args.seeds, args.out or os.path.join("benchmark_results", args.suite),
+        ray_address=args.ray_address, num_cpus=args.num_cpus, threads=args.threads, verbose=args.verbose,
+        progress=not args.no_progress,
+    )  # fmt: skip
+    failed = [r for r in results if r.error]
+    for r in failed:
+        print(f"[benchmark] {r.algorithm} on {r.dataset} seed {r.seed} failed:\n{r.error}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,149 @@
+"""The embedded HIQL critic of G-ADT: a goal-conditioned twin value and the high-level subgoal policy."""
+
+from __future__ import annotations
+
+import copy
+
+import torch as th
+from stable_baselines3.common.utils import polyak_update
+from torch import nn
+
+from sb3_adt.common.losses import awr_weights
+from sb3_adt.common.samplers import GoalBatch
+from sb3_adt.critics.iql import mlp
+
+
+class GaussianSubgoalPolicy(nn.Module):
+    """
+    HIQL's high-level policy pi_h(. | s, g): a Gaussian over the k-step jump ``s_{t+k} - s_t``.
+
+    There is no tanh squash, neither in training nor at prediction: the jump of normalized states is not bounded
+    by 1 (the authors' G-ADT rebuilds this policy with a tanh it was not trained with, pitfall 4). The standard
+    deviation is state-independent, as in HIQL; prediction uses the mean.
+
+    :param observation_dim: dimension of s (normalized)
+    :param goal_dim: dimension of g (normalized)
+    :param subgoal_dim: dimension of the jump (the prompt space)
+    :param net_arch: hidden layers of the mean network
+    :param log_std_bounds: clamp of the log standard deviation
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        goal_dim: int,
+        subgoal_dim: int,
+        net_arch: list[int],
+        log_std_bounds: tuple[float, float] = (-5.0, 2.0),
+    ) -> None:
+        super().__init__()
+        self.mean_net = mlp(observation_dim + goal_dim, subgoal_dim, net_arch, layer_norm=True)
+        self.log_std = nn.Parameter(th.zeros(subgoal_dim))
+        self.log_std_bounds = log_std_bounds
+
+    def forward(self, observations: th.Tensor, goals: th.Tensor) -> th.Tensor:
+        """The mean jump, (..., subgoal_dim)."""
+        return self.mean_net(th.cat([observations, goals], dim=-1))
+
+    def log_prob(self, observations: th.Tensor, goals: th.Tensor, jumps: th.Tensor) -> th.Tensor:
+        """log pi_h(jump | s, g), (...,)."""
+        std = self.log_std.clamp(*self.log_std_bounds).exp()
+        return th.distributions.Normal(self(observations, goals), std).log_prob(jumps).sum(-1)
+
+
+class HIQLCritic(nn.Module):
+    """
+    Hierarchical implicit Q-learning's value and high-level policy (Park et al., 2023), as G-ADT embeds them.
+
+    The value is action-free and goal-conditioned: twin networks V_1, V_2 (s, g), each trained by expectile
+    regression towards ``r + gamma * mask * Vbar_i(s', g)`` with Polyak-averaged targets Vbar. As in HIQL, the
+    expectile weight of both heads follows the sign of the shared advantage ``r + gamma * mask * min_i Vbar_i(s', g)
+    - mean_i Vbar_i(s, g)``, and V(s, g) is the mean of the two heads. The high-level policy is trained by
+    advantage-weighted regression of the k-step jump with ``A = V(s_{t+k}, g) - V(s_t, g)`` and weights
+    ``min(exp(high_level_beta * A), weight_clip)``.
+
+    :param observation_dim: dimension of s (the observation, without the episode's goal), normalized
+    :param goal_dim: dimension of g (the goal space), normalized
+    :param subgoal_dim: dimension of the high-level policy's jump (the prompt space)
+    :param net_arch: hidden layers of each value head (HIQL: 3 x 512, LayerNorm and GELU)
+    :param high_level_net_arch: hidden layers of the high-level policy (LayerNorm and GELU)
+    :param learning_rate: Adam learning rate of the value and the high-level policy
+    :param gamma: discount factor
+    :param expectile: expectile tau of the value (HIQL: 0.7)
+    :param polyak: target update rate
+    :param high_level_beta: inverse temperature of the high-level AWR (HIQL: 1.0 on AntMaze)
+    :param weight_clip: upper bound of the high-level AWR weights
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        goal_dim: int,
+        subgoal_dim: int,
+        net_arch: list[int] | None = None,
+        high_level_net_arch: list[int] | None = None,
+        learning_rate: float = 3e-4,
+        gamma: float = 0.99,
+        expectile: float = 0.7,
+        polyak: float = 0.005,
+        high_level_beta: float = 1.0,
+        weight_clip: float = 100.0,
+    ) -> None:
+        super().__init__()
+        net_arch = [512, 512, 512] if net_arch is None else list(net_arch)
+        high_level_net_arch = net_arch if high_level_net_arch is None else list(high_level_net_arch)
+        self.gamma, self.expectile, self.polyak = gamma, expectile, polyak
+        self.high_level_beta, self.weight_clip = high_level_beta, weight_clip
+        self.v_nets = nn.ModuleList([mlp(observation_dim + goal_dim, 1, net_arch, layer_norm=True) for _ in range(2)])
+        self.v_targets = copy.deepcopy(self.v_nets).requires_grad_(False)
+        self.high_level_policy = GaussianSubgoalPolicy(observation_dim, goal_dim, subgoal_dim, high_level_net_arch)
+        self.value_optimizer = th.optim.Adam(self.v_nets.parameters(), lr=learning_rate)
+        self.high_level_optimizer = th.optim.Adam(self.high_level_policy.parameters(), lr=learning_rate)
+
+    @staticmethod
+    def _heads(nets: nn.ModuleList, observations: th.Tensor, goals: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        x = th.cat([observations, goals], dim=-1)
+        return nets[0](x).squeeze(-1), nets[1](x).squeeze(-1)
+
+    def value(self, observations: th.Tensor, goals: th.Tensor, target: bool = False) -> th.Tensor:
+        """V(s, g), the mean of the twin heads, (...,)."""
+        v1, v2 = self._heads(self.v_targets if target else self.v_nets, observations, goals)
+        return (v1 + v2) / 2
+
+    def subgoal_jump(self, observations: th.Tensor, goals: th.Tensor) -> th.Tensor:
+        """The high-level policy's k-step jump pi_h(s, g) (its mean), in the prompt space."""
+        return self.high_level_policy(observations, goals)
+
+    def train_step(self, batch: GoalBatch) -> dict[str, float]:
+        """One gradient step of the value, the target update, then one step of the high-level policy."""
+        with th.no_grad():
+            next_v1, next_v2 = self._heads(self.v_targets, batch.next_observations, batch.goals)
+            target_v = self.value(batch.observations, batch.goals, target=True)
+            discount = self.gamma * batch.masks
+            advantage = batch.rewards + discount * th.min(next_v1, next_v2) - target_v
+            targets = (batch.rewards + discount * next_v1, batch.rewards + discount * next_v2)
+        # Both heads are weighted by the sign of the shared target advantage, not by their own error (HIQL).
+        weight = th.where(advantage >= 0, self.expectile, 1.0 - self.expectile)
+        heads = self._heads(self.v_nets, batch.observations, batch.goals)
+        value_loss = sum((weight * (target - v).pow(2)).mean() for target, v in zip(targets, heads, strict=True))
+        self.value_optimizer.zero_grad()
+        value_loss.backward()
+        self.value_optimizer.step()
+        polyak_update(self.v_nets.parameters(), self.v_targets.parameters(), self.polyak)
+
+        with th.no_grad():
+            high_advantage = self.value(batch.subgoal_observations, batch.goals) - self.value(
+                batch.observations, batch.goals
+            )
+            weights = awr_weights(high_advantage, self.high_level_beta, self.weight_clip)
+        log_prob = self.high_level_policy.log_prob(batch.observations, batch.goals, batch.subgoal_targets)
+        high_level_loss = -(weights * log_prob).mean()
+        self.high_level_optimizer.zero_grad()
+        high_level_loss.backward()
+        self.high_level_optimizer.step()
+        return {
+            "value_loss": value_loss.item() / 2,
+            "v_mean": heads[0].mean().item(),
+            "high_level_loss": high_level_loss.item(),
+            "high_level_weight_mean": weights.mean().item(),
+        }

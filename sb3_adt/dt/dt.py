@@ -1,0 +1,132 @@
+"""DT: the Decision Transformer as the special case of the framework with a return-to-go prompt."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any, ClassVar
+
+import minari
+import numpy as np
+import torch as th
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+
+from sb3_adt.common.datasets import OfflineData
+from sb3_adt.common.offline_algorithm import OfflineAlgorithm
+from sb3_adt.dt.policies import DTPolicy
+
+
+def returns_to_go(rewards: np.ndarray, episode_starts: np.ndarray) -> np.ndarray:
+    """
+    Undiscounted return from each step to the end of its episode.
+
+    :param rewards: per-step rewards of the flat dataset, (N,)
+    :param episode_starts: first row of each episode, (E,)
+    :return: ``R_t = sum_{i >= t} r_i`` within each episode, (N,)
+    """
+    rewards = np.asarray(rewards, dtype=np.float64)
+    totals = np.add.reduceat(rewards, episode_starts)
+    episode = np.repeat(np.arange(len(episode_starts)), np.diff(np.append(episode_starts, len(rewards))))
+    # Return-to-go = episode total minus what came before the step in its episode.
+    before = np.cumsum(rewards) - rewards
+    before -= (np.cumsum(rewards) - rewards)[episode_starts][episode]
+    return (totals[episode] - before).astype(np.float32)
+
+
+class DT(OfflineAlgorithm):
+    """
+    Decision Transformer (Chen et al., 2021) in the ADT framework: the prompt is the return-to-go, the low-level
+    loss plain regression (every weight 1), and there is no critic (``critic_steps`` is 0).
+
+    At prediction the prompt starts at ``target_return`` and is decremented by the rewards received, so DT needs
+    the rewards: :meth:`predict` takes ``rewards=...`` and :func:`sb3_adt.common.evaluation.evaluate_policy` feeds
+    them. SB3's ``evaluate_policy`` (and rl-zoo3's ``enjoy``) never pass rewards; without them the prompt stays
+    at the target (a warning says so once).
+
+    :param policy: the policy model (``"TransformerPolicy"``)
+    :param dataset: a Minari dataset id, a ``MinariDataset`` or an ``OfflineData``
+    :param env: optional evaluation env
+    :param target_return: desired episode return at prediction, in reward units; None: the best return in the
+        dataset
+    :param return_scale: the prompt is ``return_to_go * return_scale`` (0.001 for MuJoCo, as DT and CORL)
+    :param kwargs: see :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm` (``critic_steps`` is ignored)
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "TransformerPolicy": DTPolicy,
+        "MlpPolicy": DTPolicy,
+        "MultiInputPolicy": DTPolicy,
+    }
+    policy: DTPolicy
+
+    def __init__(
+        self,
+        policy: str | type[DTPolicy] = "TransformerPolicy",
+        dataset: str | minari.MinariDataset | OfflineData | None = None,
+        env: GymEnv | str | None = None,
+        learning_rate: float | Schedule = 1e-4,
+        batch_size: int = 256,
+        context_len: int = 20,
+        target_return: float | None = None,
+        return_scale: float = 1.0,
+        _init_setup_model: bool = True,
+        **kwargs: Any,
+    ) -> None:
+        kwargs["critic_steps"] = 0
+        self.target_return = target_return
+        self.return_scale = return_scale
+        self._returns_to_go: np.ndarray | None = None
+        self._warned_no_rewards = False
+        super().__init__(
+            policy, dataset, env, learning_rate, batch_size, context_len, _init_setup_model=False, **kwargs
+        )
+        if self.target_return is None and self.data is not None:
+            self.target_return = float(self.data.episode_returns().max())
+        if _init_setup_model:
+            self._setup_model()
+
+    def _policy_kwargs(self) -> dict[str, Any]:
+        target = 0.0 if self.target_return is None else float(self.target_return)
+        return {**super()._policy_kwargs(), "target_return": target, "return_scale": self.return_scale}
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_returns_to_go", "_warned_no_rewards"]
+
+    def set_dataset(self, dataset: str | minari.MinariDataset | OfflineData, download: bool = False) -> None:
+        super().set_dataset(dataset, download)
+        self._returns_to_go = None
+
+    def _relabel(self, rows: np.ndarray, states: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        if self._returns_to_go is None:
+            data = self._require_data()
+            self._returns_to_go = returns_to_go(data.rewards, data.episode_starts)
+        rtg = th.as_tensor(self._returns_to_go[rows], device=states.device)
+        prompts = self.policy.high_level.relabel(states, actions, returns_to_go=rtg)
+        return prompts, th.ones(len(states), device=states.device)
+
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+        rewards: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """
+        Act as :meth:`HierarchicalTransformerPolicy.predict`, with the return-to-go decremented by ``rewards``.
+
+        :param observation: the input observation(s)
+        :param state: the context returned by the previous call (None at the start)
+        :param episode_start: per env, whether ``observation`` starts a new episode
+        :param deterministic: unused, the policy is deterministic
+        :param rewards: per env, the reward received since the previous call (the last ``env.step``'s reward)
+        :return: the actions and the new context
+        """
+        if rewards is None and state is not None and not self._warned_no_rewards:
+            self._warned_no_rewards = True
+            warnings.warn(
+                "DT.predict() got no rewards, so its return-to-go prompt is not decremented. Pass rewards=... or "
+                "evaluate with sb3_adt.common.evaluation.evaluate_policy, which feeds them.",
+                stacklevel=2,
+            )
+        return self.policy.predict(observation, state, episode_start, deterministic, rewards=rewards)

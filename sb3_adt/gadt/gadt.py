@@ -1,0 +1,193 @@
+"""G-ADT: the goal-prompted Autotuned Decision Transformer (section 3.2.2 of the paper)."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import minari
+import numpy as np
+import torch as th
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+
+from sb3_adt.common.datasets import OfflineData
+from sb3_adt.common.losses import awr_weights
+from sb3_adt.common.offline_algorithm import OfflineAlgorithm
+from sb3_adt.common.samplers import GoalSampler, episode_last_rows, hindsight_subgoal_rows
+from sb3_adt.gadt.policies import GADTPolicy, check_goal_space
+
+
+class GADT(OfflineAlgorithm):
+    """
+    Goal-prompted Autotuned Decision Transformer.
+
+    An embedded HIQL critic is pretrained on the dataset with HIQL's goal relabeling (see
+    :class:`~sb3_adt.common.samplers.GoalSampler`): a goal-conditioned value V(s, g) and a high-level policy that
+    proposes the k-step jump ``s_{t+k} - s_t`` towards a goal (k = ``way_steps``). The low-level transformer acts
+    on ``[subgoal ; state]`` tokens. In training the subgoal of step t is the hindsight subgoal s_{t+k} of the
+    same episode (clamped at its end) and the loss is advantage-weighted regression with weights
+    ``min(exp(beta * (V(s_{t+1}, g_t) - V(s_t, g_t))), weight_clip)``, g_t the subgoal (as a goal-space point: the
+    achieved goal of s_{t+k}). At prediction the subgoal is ``s + pi_h(s, desired_goal)``, recomputed at every step.
+    The dataset's rewards and terminals are not used (nor ``reward_scale`` / ``reward_shift``): the value's
+    reward ``success - 1`` comes from reaching the relabeled goal.
+
+    The dataset (and env) must have goal dict observations (``observation``, ``achieved_goal``,
+    ``desired_goal``); V-ADT needs none. PointMaze and AntMaze report reaching the goal as ``info["success"]``;
+    SB3's ``EvalCallback`` reads ``info["is_success"]``: wrap the evaluation env in
+    :class:`~sb3_adt.common.wrappers.SuccessInfoWrapper` (and make it with ``continuing_task=False`` so that an
+    episode ends when its goal is reached) to see ``eval/success_rate``.
+
+    Paper: "Rethinking Decision Transformer via Hierarchical Reinforcement Learning" (Ma et al., ICML 2024);
+    the critic: "HIQL: Offline Goal-Conditioned RL with Latent States as Actions" (Park et al., NeurIPS 2023).
+
+    :param policy: the policy model (``"TransformerPolicy"``)
+    :param dataset: a goal-conditioned Minari dataset id, a ``MinariDataset`` or an ``OfflineData``
+    :param env: optional evaluation env (goal dict observations)
+    :param learning_rate: transformer learning rate
+    :param batch_size: transformer minibatch size (segments)
+    :param context_len: K, timesteps per segment (paper: 10 for G-ADT)
+    :param way_steps: k, the steps between a state and its subgoal (paper: 30, 20 for kitchen partial / mixed)
+    :param beta: inverse temperature of the low-level AWR loss (paper: 1.0 for all G-ADT datasets)
+    :param prompt_space: ``"observation"`` (the paper and HIQL: the subgoal is an observation) or ``"goal"`` (an
+        achieved-goal point, the Waypoint Transformer's choice)
+    :param low_level_loss: ``"awr"`` (ADT) or ``"regression"`` (unweighted, an ablation)
+    :param weight_clip: upper bound of the AWR weights, low and high level
+    :param p_curr: probability of the current step as the value's goal
+    :param p_traj: probability of a geometric-future step of the same episode as the value's goal
+    :param p_random: probability of a uniformly random dataset step as the value's goal
+    :param goal_radius: distance within which a goal counts as reached (PointMaze and AntMaze: 0.45)
+    :param gamma: discount factor of the value and of the geometric goal offset
+    :param expectile: expectile tau of the value (HIQL: 0.7)
+    :param critic_learning_rate: Adam learning rate of the value and the high-level policy
+    :param critic_polyak: target update rate of the value
+    :param critic_net_arch: hidden layers of each value head (HIQL: 3 x 512)
+    :param high_level_net_arch: hidden layers of the high-level policy (default: ``critic_net_arch``)
+    :param high_level_beta: inverse temperature of the high-level AWR (HIQL: 1.0)
+    :param kwargs: see :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "TransformerPolicy": GADTPolicy,
+        "MultiInputPolicy": GADTPolicy,
+    }
+    policy: GADTPolicy
+
+    def __init__(
+        self,
+        policy: str | type[GADTPolicy] = "TransformerPolicy",
+        dataset: str | minari.MinariDataset | OfflineData | None = None,
+        env: GymEnv | str | None = None,
+        learning_rate: float | Schedule = 1e-4,
+        batch_size: int = 256,
+        context_len: int = 10,
+        way_steps: int = 30,
+        beta: float = 1.0,
+        prompt_space: str = "observation",
+        low_level_loss: str = "awr",
+        weight_clip: float = 100.0,
+        p_curr: float = 0.2,
+        p_traj: float = 0.5,
+        p_random: float = 0.3,
+        goal_radius: float = 0.45,
+        gamma: float = 0.99,
+        expectile: float = 0.7,
+        critic_learning_rate: float = 3e-4,
+        critic_polyak: float = 0.005,
+        critic_net_arch: list[int] | None = None,
+        high_level_net_arch: list[int] | None = None,
+        high_level_beta: float = 1.0,
+        _init_setup_model: bool = True,
+        **kwargs: Any,
+    ) -> None:
+        if low_level_loss not in ("awr", "regression"):
+            raise ValueError(f"low_level_loss must be 'awr' or 'regression', got {low_level_loss!r}")
+        if prompt_space not in ("observation", "goal"):
+            raise ValueError(f"prompt_space must be 'observation' or 'goal', got {prompt_space!r}")
+        if way_steps < 1:
+            raise ValueError(f"way_steps must be at least 1, got {way_steps}")
+        probs = np.array([p_curr, p_traj, p_random])
+        if np.any(probs < 0) or abs(probs.sum() - 1.0) > 1e-6:
+            raise ValueError(f"p_curr, p_traj and p_random must be non-negative and sum to 1, got {probs.tolist()}")
+        self.way_steps = way_steps
+        self.beta = beta
+        self.prompt_space = prompt_space
+        self.low_level_loss = low_level_loss
+        self.weight_clip = weight_clip
+        self.p_curr, self.p_traj, self.p_random = p_curr, p_traj, p_random
+        self.goal_radius = goal_radius
+        self.gamma = gamma
+        self.expectile = expectile
+        self.critic_learning_rate = critic_learning_rate
+        self.critic_polyak = critic_polyak
+        self.critic_net_arch = critic_net_arch
+        self.high_level_net_arch = high_level_net_arch
+        self.high_level_beta = high_level_beta
+        super().__init__(
+            policy, dataset, env, learning_rate, batch_size, context_len, _init_setup_model=False, **kwargs
+        )
+        if self.data is not None:
+            check_goal_space(self.data.observation_space, f"Dataset '{self.data.dataset_id}'")
+        elif self.env is not None:
+            check_goal_space(self.env.observation_space, "The env")
+        if _init_setup_model:
+            self._setup_model()
+
+    def _policy_kwargs(self) -> dict[str, Any]:
+        return {
+            **super()._policy_kwargs(),
+            "prompt_space": self.prompt_space,
+            "critic_kwargs": dict(
+                net_arch=self.critic_net_arch, high_level_net_arch=self.high_level_net_arch,
+                learning_rate=self.critic_learning_rate, gamma=self.gamma, expectile=self.expectile,
+                polyak=self.critic_polyak, high_level_beta=self.high_level_beta, weight_clip=self.weight_clip,
+            ),
+        }  # fmt: skip
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        if self.data is not None and not self.critic_pretrained:
+            goals = self.data.parts["achieved_goal"]
+            self.policy.set_goal_normalization(goals.mean(0), goals.std(0) + 1e-3)
+
+    def _critic_optimizer_names(self) -> list[str]:
+        return ["policy.critic.value_optimizer", "policy.critic.high_level_optimizer"]
+
+    # ---- goal-conditioned data ------------------------------------------------------------------------------
+
+    def _goal_arrays(self, rows: np.ndarray | slice) -> dict[str, th.Tensor]:
+        """Normalized observation, next observation, goal-space and prompt-space points of dataset rows."""
+        data = self._require_data()
+        to = lambda x: th.as_tensor(x[rows], dtype=th.float32, device=self.device)  # noqa: E731
+        with th.no_grad():
+            arrays = {
+                "observations": self.policy.normalize_observation(to(data.parts["observation"])),
+                "next_observations": self.policy.normalize_observation(to(data.next_parts["observation"])),
+                "goals": self.policy.normalize_goal(to(data.parts["achieved_goal"])),
+            }
+        arrays["subgoal_points"] = arrays["observations" if self.prompt_space == "observation" else "goals"]
+        return arrays
+
+    def _make_transition_sampler(self) -> GoalSampler:  # type: ignore[override]
+        data = self._require_data()
+        arrays = self._goal_arrays(slice(None))
+        return GoalSampler(
+            **arrays, achieved_goals=data.parts["achieved_goal"], episode_starts=data.episode_starts,
+            episode_lengths=data.episode_lengths, way_steps=self.way_steps, p_curr=self.p_curr, p_traj=self.p_traj,
+            p_random=self.p_random, gamma=self.gamma, goal_radius=self.goal_radius, device=self.device,
+            seed=self.seed,
+        )  # fmt: skip
+
+    def _critic_update(self, sampler: GoalSampler) -> dict[str, float]:  # type: ignore[override]
+        return self.policy.critic.train_step(sampler.sample(self.critic_batch_size))
+
+    def _relabel(self, rows: np.ndarray, states: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        data = self._require_data()
+        last_rows = episode_last_rows(data.episode_starts, data.episode_lengths)
+        sub_rows = hindsight_subgoal_rows(rows, last_rows, self.way_steps)
+        here, subgoal = self._goal_arrays(rows), self._goal_arrays(sub_rows)
+        prompts = self.policy.high_level.relabel(states, actions, subgoals=subgoal["subgoal_points"])
+        if self.low_level_loss == "regression":
+            return prompts, th.ones(len(rows), device=states.device)
+        critic, goal = self.policy.critic, subgoal["goals"]
+        advantage = critic.value(here["next_observations"], goal) - critic.value(here["observations"], goal)
+        return prompts, awr_weights(advantage, self.beta, self.weight_clip)

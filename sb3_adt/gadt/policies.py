@@ -1,0 +1,108 @@
+"""G-ADT's policy: the HIQL high-level policy's subgoal as the prompt of the low-level transformer."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.type_aliases import PyTorchObs
+
+from sb3_adt.common.datasets import GOAL_KEYS, is_goal_space
+from sb3_adt.common.policies import HierarchicalTransformerPolicy
+from sb3_adt.common.prompts import HighLevelPolicy, NoPrompt, SubgoalPrompt
+from sb3_adt.critics.hiql import HIQLCritic
+
+
+def check_goal_space(observation_space: spaces.Space, source: str = "The dataset") -> None:
+    """Raise the error that explains why G-ADT needs goal dict observations, and what to use instead."""
+    if not is_goal_space(observation_space):
+        raise ValueError(
+            f"{source} has observation space {observation_space}, but G-ADT needs goal dict observations with "
+            f"keys {GOAL_KEYS} (a goal-conditioned Minari dataset such as PointMaze or AntMaze): its high-level "
+            "policy proposes subgoals towards the desired_goal. For a dataset without goals use V-ADT "
+            "(sb3_adt.VADT), which needs none."
+        )
+    achieved, desired = observation_space["achieved_goal"], observation_space["desired_goal"]
+    if np.prod(achieved.shape) != np.prod(desired.shape):
+        raise ValueError(
+            f"achieved_goal {achieved.shape} and desired_goal {desired.shape} must live in the same goal space."
+        )
+
+
+class GADTPolicy(HierarchicalTransformerPolicy):
+    """
+    Hierarchical policy of G-ADT: the subgoal ``s + pi_h(s, desired_goal)`` from the embedded HIQL critic, and the
+    causal transformer on ``[subgoal ; state]`` tokens.
+
+    The state is ``[observation ; desired_goal]``, normalized once with the dataset statistics (pitfall 8). The
+    HIQL value V(s, g) and the high-level policy take the observation part of that state and a goal-space point;
+    every goal-space point (the achieved goals of relabeling, the desired goal at prediction, the goal-space
+    subgoal) is normalized with one set of statistics, those of the dataset's achieved goals. Not those of
+    ``desired_goal``: a dataset with a single goal has a near-zero desired-goal spread, which would blow up every
+    other goal.
+
+    :param prompt_space: ``"observation"`` (subgoal tokens are observations, the paper) or ``"goal"`` (achieved-goal
+        points, the Waypoint Transformer's choice)
+    :param prompt: ``"subgoal"`` (G-ADT) or ``"none"`` (the no-prompt ablation, e.g. behavior cloning)
+    :param kwargs: see :class:`~sb3_adt.common.policies.HierarchicalTransformerPolicy`
+    """
+
+    critic: HIQLCritic
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        *args: Any,
+        prompt_space: str = "observation",
+        prompt: str = "subgoal",
+        **kwargs: Any,
+    ) -> None:
+        check_goal_space(observation_space, "The observation space")
+        if prompt not in ("subgoal", "none"):
+            raise ValueError(f"prompt must be 'subgoal' or 'none', got {prompt!r}")
+        if prompt_space not in ("observation", "goal"):
+            raise ValueError(f"prompt_space must be 'observation' or 'goal', got {prompt_space!r}")
+        self.prompt_space, self.prompt = prompt_space, prompt
+        self.observation_dim = int(np.prod(observation_space["observation"].shape))
+        self.goal_dim = int(np.prod(observation_space["desired_goal"].shape))
+        super().__init__(observation_space, *args, **kwargs)
+        self.register_buffer("goal_mean", th.zeros(self.goal_dim))
+        self.register_buffer("goal_std", th.ones(self.goal_dim))
+        self._arch.update(prompt_space=prompt_space, prompt=prompt)
+
+    @property
+    def subgoal_dim(self) -> int:
+        return self.observation_dim if self.prompt_space == "observation" else self.goal_dim
+
+    def make_critic(self, **critic_kwargs: Any) -> HIQLCritic:
+        return HIQLCritic(self.observation_dim, self.goal_dim, self.subgoal_dim, **critic_kwargs)
+
+    def make_high_level(self) -> HighLevelPolicy:
+        if self.prompt == "none":
+            return NoPrompt()
+        return SubgoalPrompt(self.critic, self.observation_dim, self.goal_dim, self.prompt_space)
+
+    def normalize_observation(self, observations: th.Tensor) -> th.Tensor:
+        """Normalize the observation part of the state (raw, (..., observation_dim))."""
+        d = self.observation_dim
+        return (observations - self.state_mean[:d]) / self.state_std[:d]
+
+    def set_goal_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:
+        self.goal_mean.copy_(th.as_tensor(mean))
+        self.goal_std.copy_(th.as_tensor(std))
+
+    def normalize_goal(self, goals: th.Tensor) -> th.Tensor:
+        """Normalize goal-space points (achieved or desired goals) with the statistics of the achieved goals."""
+        return (goals - self.goal_mean) / self.goal_std
+
+    def observation_prompt(self, obs: PyTorchObs, states: th.Tensor) -> th.Tensor:
+        if self.prompt == "none":
+            return self.high_level(states)
+        goals = self.normalize_goal(obs["desired_goal"].flatten(1).float())
+        achieved = self.normalize_goal(obs["achieved_goal"].flatten(1).float())
+        return self.high_level(states, goals=goals, achieved_goals=achieved)
+
+
+TransformerPolicy = GADTPolicy

@@ -1,0 +1,97 @@
+"""IQL's policy: the embedded IQL critic and a Markov MLP actor in place of the transformer."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.type_aliases import Schedule
+from torch import nn
+
+from sb3_adt.critics.iql import mlp
+from sb3_adt.vadt.policies import VADTPolicy
+
+
+class MlpActor(nn.Module):
+    """
+    A Markov actor with the transformer's call signature: each step's action from its own ``[prompt ; state]``,
+    ignoring the context (past actions and timesteps), through ``tanh``.
+
+    :param state_dim: dimension of s_t
+    :param prompt_dim: dimension of p_t (0 for IQL)
+    :param action_dim: dimension of a_t
+    :param net_arch: hidden layers
+    """
+
+    def __init__(self, state_dim: int, prompt_dim: int, action_dim: int, net_arch: list[int]) -> None:
+        super().__init__()
+        self.net = mlp(prompt_dim + state_dim, action_dim, net_arch)
+
+    def forward(self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor) -> th.Tensor:
+        return th.tanh(self.net(th.cat([prompts, states], dim=-1)))
+
+
+def install_mlp_actor(
+    policy: VADTPolicy | Any,
+    net_arch: list[int] | None,
+    lr_schedule: Schedule,
+    optimizer_class: type[th.optim.Optimizer],
+    weight_decay: float,
+) -> None:
+    """
+    Replace a hierarchical policy's transformer by an :class:`MlpActor` on ``[prompt ; state]``, with an optimizer
+    of its own (the critic baselines IQL and HIQL are the ADT policies with this low level and a context of 1).
+
+    :param policy: a built :class:`~sb3_adt.common.policies.HierarchicalTransformerPolicy`
+    :param net_arch: hidden layers of the actor (default [256, 256], as IQL and HIQL)
+    :param lr_schedule: learning rate schedule
+    :param optimizer_class: optimizer class
+    :param weight_decay: weight decay of the optimizer
+    """
+    policy.net_arch = [256, 256] if net_arch is None else list(net_arch)
+    policy.transformer = MlpActor(policy.state_dim, policy.high_level.prompt_dim, policy.action_dim, policy.net_arch)
+    policy.optimizer = optimizer_class(policy.transformer.parameters(), lr=lr_schedule(1), weight_decay=weight_decay)
+    policy._arch.update(net_arch=policy.net_arch)
+    for key in ("d_model", "n_layers", "n_heads", "context_len", "tokens_per_step", "dropout"):
+        policy._arch.pop(key, None)
+
+
+#: The transformer arguments a policy with an MLP actor fixes (a minimal transformer is built, then replaced).
+MLP_ACTOR_FIXED = dict(context_len=1, n_layers=1, d_model=8, n_heads=1)
+
+
+class IQLPolicy(VADTPolicy):
+    """
+    IQL as a configuration of the hierarchical policy: no prompt, a context of one step, and an MLP actor as the
+    low-level policy (the framework calls the low level ``transformer``; here it is :class:`MlpActor`).
+
+    :param observation_space: observation space
+    :param action_space: Box action space
+    :param lr_schedule: learning rate schedule of the actor
+    :param net_arch: hidden layers of the actor (IQL: [256, 256])
+    :param weight_decay: weight decay of the actor's optimizer
+    :param optimizer_class: optimizer of the actor (IQL: Adam)
+    :param kwargs: see :class:`~sb3_adt.vadt.policies.VADTPolicy` (``prompt`` is always ``"none"``)
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | None = None,
+        weight_decay: float = 0.0,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        **kwargs: Any,
+    ) -> None:
+        kwargs.update(prompt="none", **MLP_ACTOR_FIXED)
+        super().__init__(
+            observation_space, action_space, lr_schedule, weight_decay=weight_decay, optimizer_class=optimizer_class,
+            **kwargs,
+        )  # fmt: skip
+        install_mlp_actor(self, net_arch, lr_schedule, optimizer_class, weight_decay)
+        self._arch.pop("prompt", None)
+
+
+MlpPolicy = IQLPolicy

@@ -1,0 +1,73 @@
+"""The benchmark runner: the smoke suite end to end through Ray, the table, and V-ADT against DT on stitching."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sb3_adt.benchmark.report import markdown_table
+from sb3_adt.benchmark.runner import RunResult, build_kwargs
+from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, algorithm_applies, import_object
+
+
+def test_every_algorithm_gets_arguments_its_class_accepts():
+    import inspect
+
+    for name, spec in ALGORITHMS.items():
+        cls = import_object(spec.path)
+        accepted = set()
+        for klass in cls.__mro__:
+            if "__init__" in klass.__dict__:
+                accepted |= set(inspect.signature(klass.__init__).parameters)
+        for suite in SUITES.values():
+            for dataset in suite.datasets.values():
+                if algorithm_applies(name, dataset):
+                    unknown = set(build_kwargs(suite, name, dataset, 0)) - accepted
+                    assert not unknown, (name, unknown)
+
+
+def test_markdown_table_mean_and_std_over_seeds():
+    results = [RunResult("vadt", "stitch", "x", s, final_normalized=v, final_return=v) for s, v in enumerate([80, 90])]
+    results.append(RunResult("dt", "stitch", "x", 0, final_normalized=None, final_return=-3.0))
+    results.append(RunResult("iql", "stitch", "x", 0, error="boom"))
+    table = markdown_table(results, "test")
+    assert "| dataset | vadt | dt | iql |" in table
+    assert "85.0 ± 5.0" in table and "-3.0 *" in table and "(1 failed)" in table
+
+
+def test_smoke_suite_writes_table_plots_and_results(tmp_path):
+    out = tmp_path / "out"
+    env = {**os.environ, "SB3_ADT_TEST_THREADS": "1", "RAY_DEDUP_LOGS": "0"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "sb3_adt.benchmark", "--suite", "smoke", "--out", str(out), "--num-cpus", "2",
+         "--minari-root", str(tmp_path / "minari")],
+        capture_output=True, text=True, timeout=600, env=env,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    for name in ("table.md", "learning_curves.png", "results.json", "results.csv", "curves.csv"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    results = json.loads((out / "results.json").read_text())
+    suite = SUITES["smoke"]
+    assert len(results) == len(suite.datasets) * len(suite.algorithms)
+    for r in results:
+        assert r["error"] is None and r["final_normalized"] is not None
+        assert r["steps"][-1] == suite.steps and len(r["steps"]) == suite.steps // suite.eval_freq
+        assert (out / "runs" / r["algorithm"] / r["dataset"] / "seed_0" / "progress.csv").is_file()
+    table = (out / "table.md").read_text()
+    assert all(f"| {d} |" in table for d in suite.datasets)
+    assert "[benchmark] 6/6" in proc.stdout + proc.stderr  # progress lines
+
+
+@pytest.mark.slow
+def test_vadt_beats_dt_on_the_stitching_task(tmp_path):
+    """The paper's central claim on issue 4's stitching task: V-ADT clearly above DT (the quick suite's budget)."""
+    from sb3_adt.benchmark.runner import run_benchmark
+
+    os.environ["MINARI_DATASETS_PATH"] = str(tmp_path / "minari")
+    results = run_benchmark("quick", ["vadt", "dt"], ["stitch"], seeds=2, out=tmp_path / "out", num_cpus=2,
+                            progress=False)  # fmt: skip
+    scores = {a: np.mean([r.final_normalized for r in results if r.algorithm == a]) for a in ("vadt", "dt")}
+    assert scores["vadt"] > scores["dt"] + 20, scores

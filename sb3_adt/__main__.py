@@ -54,7 +54,8 @@ def main(argv: list[str] | None = None) -> float:
     model.save(out / "vadt.zip")
 
     returns = np.array([ep.rewards.sum() for ep in dataset.iterate_episodes()])
-    print(f"dataset {dataset.id}: {dataset.total_episodes} episodes, return {returns.mean():.1f} +- {returns.std():.1f}")
+    print(f"dataset {dataset.id}: {dataset.total_episodes} episodes, "
+          f"return {returns.mean():.1f} +- {returns.std():.1f}")  # fmt: skip
     print(f"V-ADT score: {mean:.1f} +- {std:.1f} over {args.episodes} episodes", end="")
     try:
         print(f" (normalized {float(minari.get_normalized_score(dataset, np.array([mean]))[0]) * 100:.1f})")

@@ -82,6 +82,7 @@ def test_vadt_ablations_train_and_predict(pendulum_dataset, ablation, tmp_path):
 @pytest.fixture(scope="module")
 def goal_dataset(minari_root):
     import gymnasium_robotics
+
     from helpers import make_dataset, random_rollouts
 
     gym.register_envs(gymnasium_robotics)

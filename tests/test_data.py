@@ -2,9 +2,10 @@ import gymnasium_robotics  # noqa: F401  (registers PointMaze)
 import numpy as np
 import pytest
 
-from helpers import make_dataset, random_rollouts
 from sb3_adt import VADT, DatasetNotFoundError, OfflineData
 from sb3_adt.common.samplers import SegmentSampler, TransitionSampler
+
+from helpers import make_dataset, random_rollouts
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,16 @@ from sb3_adt.datasets import (
     stitched_policy,
 )
 from sb3_adt.datasets.__main__ import main
-from sb3_adt.datasets.stitch import POINT_A, POINT_B, POINT_D, POINT_E
+from sb3_adt.datasets.stitch import (
+    POINT_A,
+    POINT_B,
+    POINT_C,
+    POINT_D,
+    POINT_E,
+    POINT_F,
+    STITCH_EPISODE_STEPS,
+    StitchEnv,
+)
 
 torch.set_num_threads(1)
 
@@ -311,9 +320,19 @@ def test_stitch_dataset(minari_dir: Path) -> None:
     from_a = [ep for ep in episodes if np.linalg.norm(ep.observations[0] - POINT_A) < 0.2]
     from_d = [ep for ep in episodes if np.linalg.norm(ep.observations[0] - POINT_D) < 0.2]
     assert len(from_a) + len(from_d) == len(episodes) and from_a and from_d
-    # Both kinds of trajectory go through the shared middle state b.
-    for episode in episodes:
+    # From a, two kinds of trajectory: a->b->c and the a->f branch to the dead end f.
+    a_to_f = [ep for ep in from_a if np.linalg.norm(ep.observations[-1] - POINT_F) < 0.3]
+    a_to_c = [ep for ep in from_a if np.linalg.norm(ep.observations[-1] - POINT_C) < 0.3]
+    assert a_to_f and a_to_c and len(a_to_f) + len(a_to_c) == len(from_a)
+    # The d->b->e and a->b->c trajectories go through the shared middle state b; the a->f ones do not, and their
+    # first move (up-right) differs from the a->b one (down-right).
+    for episode in from_d + a_to_c:
         assert np.linalg.norm(episode.observations - POINT_B, axis=1).min() < 0.25
+    for episode in a_to_f:
+        assert np.linalg.norm(episode.observations - POINT_B, axis=1).min() > 0.8
+        assert episode.actions[0, 1] > 0.5
+    for episode in a_to_c:
+        assert episode.actions[0, 1] < -0.5
 
     # The optimum from the evaluation start, reached in the real env by stitching a->b with b->e ...
     eval_env = dataset.recover_environment(eval_env=True)
@@ -330,14 +349,35 @@ def test_stitch_dataset(minari_dir: Path) -> None:
         stitched_returns.append(total)
     optimum = min(stitched_returns)
     assert optimum >= 10.0
-    # ... is in no trajectory of the data that starts there, though the data do reach e from d.
-    best_from_a = max(float(ep.rewards.sum()) for ep in from_a)
-    assert best_from_a < 0.2 * optimum
-    assert max(float(ep.rewards.sum()) for ep in from_d) >= 0.9 * optimum
+    # ... is in no trajectory of the data that starts there (none reaches e), though the data do reach e from d.
     for episode in from_a:
         assert np.linalg.norm(episode.observations - POINT_E, axis=1).min() > 0.5
+    assert max(float(ep.rewards.sum()) for ep in from_d) >= 0.9 * optimum
+    # The trap for return conditioning: the best return from a in the data is the dead end's, well above a->b->c
+    # and well below the optimum (and below the return DT is prompted with, the dataset's best).
+    best_via_b = max(float(ep.rewards.sum()) for ep in a_to_c)
+    best_via_f = min(float(ep.rewards.sum()) for ep in a_to_f)
+    assert best_via_b < 0.15 * optimum
+    assert 2 * best_via_b < best_via_f
+    best_from_a = max(float(ep.rewards.sum()) for ep in from_a)
+    assert best_from_a == max(float(ep.rewards.sum()) for ep in a_to_f) < 0.45 * optimum
     assert np.isclose(dataset.storage.metadata["ref_max_score"], np.mean(stitched_returns), atol=1.0)
-    assert minari.get_normalized_score(dataset, np.array([best_from_a]))[0] < 0.2
+    assert minari.get_normalized_score(dataset, np.array([best_from_a]))[0] < 0.45
+
+
+def test_stitch_env_rewards() -> None:
+    # Walk from a (no start noise) to each point and stay there: the reward per step of c, e, f and b.
+    env = StitchEnv(start_noise=0.0)
+    rewards = {}
+    for name, point in (("c", POINT_C), ("e", POINT_E), ("f", POINT_F), ("b", POINT_B)):
+        obs, _ = env.reset(seed=0)
+        for _ in range(STITCH_EPISODE_STEPS):
+            obs, reward, *_ = env.step(np.clip((point - obs) / env.step_size, -1.0, 1.0).astype(np.float32))
+        assert np.linalg.norm(obs - point) < 1e-6
+        rewards[name] = reward
+    assert rewards == {"c": 0.1, "e": 1.0, "f": 0.25, "b": 0.0}
+    with pytest.raises(ValueError):
+        StitchEnv(start="f")
 
 
 def test_stitch_same_seed_same_data(minari_dir: Path) -> None:

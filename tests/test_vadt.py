@@ -144,11 +144,14 @@ def test_logger_writes_critic_and_train_keys(pendulum_dataset, tmp_path):
 
 
 @pytest.mark.parametrize("kwargs", [dict(train_prompt="q"), dict(low_level_loss="regression"), dict(bf16=True),
-                                    dict(policy_kwargs=dict(d_model=16, n_layers=1, tokens_per_step=3)),
-                                    dict(policy_kwargs=dict(d_model=16, n_layers=1, prompt="none"))])  # fmt: skip
+                                    dict(tokens_per_step=3), dict(prompt="none")])  # fmt: skip
 def test_variants_train_and_predict(pendulum_dataset, kwargs):
     model = VADT(dataset="test/pendulum-mixed-v0", **{**SMALL, **kwargs}).learn(5)
     assert rollout_actions(model, n_envs=2, steps=3).shape == (3, 2, 1)
+    if "tokens_per_step" in kwargs:
+        assert model.policy.transformer.tokens_per_step == 3
+    if "prompt" in kwargs:
+        assert model.policy.high_level.prompt_dim == 0
 
 
 def test_bad_arguments_are_refused(pendulum_dataset):

@@ -1,13 +1,22 @@
 """
-A tiny task whose best behavior is reachable only by stitching trajectories (the ADT paper's a->b->c / d->b->e).
+A tiny task whose best behavior is reachable only by stitching trajectories (the ADT paper's a->b->c / d->b->e),
+with a trap for return-conditioned policies.
 
 A point moves in the plane. Starting points ``a`` = (-1, 1) and ``d`` = (-1, -1), a shared middle point
-``b`` = (0, 0), and two ends: ``c`` = (1, 1), which pays a little, and ``e`` = (1, -1), which pays a lot.
-The dataset holds only a->b->c trajectories (low return) and d->b->e trajectories (high return, but they
-start at ``d``). The evaluation env starts at ``a``: no trajectory of the data that starts there does well,
-yet the straight line a->b->e, the first half of one kind of trajectory and the second half of the other,
-earns the high return. Return-conditioned sequence models that only imitate whole trajectories stay at ``c``;
-methods whose prompt comes from a learned value (V-ADT) can stitch at ``b``.
+``b`` = (0, 0), and three ends: ``c`` = (1, 1), which pays a little (0.1 per step), ``e`` = (1, -1), which
+pays a lot (1 per step), and a dead end ``f`` = (0, 1.3) next to ``a``, which pays a medium reward (0.25 per
+step). The dataset holds three kinds of trajectory: a->b->c (return about 1.3) and a->f (about 4.5), which start
+at ``a``, and d->b->e (about 14), which starts at ``d``. The evaluation env starts at ``a``: no trajectory of the
+data that starts there reaches ``e``, yet the straight line a->b->e, the first half of an a->b->c trajectory and
+the second half of a d->b->e one, earns the high return.
+
+The trap: a->b and d->b earn nothing, so without the ``f`` branch a return-conditioned policy (DT) prompted
+with the dataset's best return (about 14) would go a->b (the only way out of ``a`` in the data), arrive at ``b``
+still holding the high return-to-go, and follow d->b->e: it would stitch by accident. With the branch, the
+highest return from ``a`` in the data is the a->f one, so a return-to-go above every return seen at ``a`` pulls
+DT towards ``f`` (first action up-right, where a->b goes down-right) and away from ``b``. A learned value
+(V-ADT's prompt and AWR weights) instead sees ``b``'s continuation to ``e``: V along a->b inherits V(b), which
+the expectile takes from the d->b->e actions, so the in-sample optimum from ``a`` goes through ``b`` to ``e``.
 """
 
 from __future__ import annotations
@@ -29,11 +38,12 @@ POINT_B = np.array([0.0, 0.0])
 POINT_C = np.array([1.0, 1.0])
 POINT_D = np.array([-1.0, -1.0])
 POINT_E = np.array([1.0, -1.0])
+POINT_F = np.array([0.0, 1.3])
 
 
 class StitchEnv(gym.Env):
     """
-    Point in the plane with a branching point ``b``; reward 1 per step near ``e``, 0.1 per step near ``c``.
+    Point in the plane with a branching point ``b``; reward per step 1 near ``e``, 0.1 near ``c``, 0.25 near ``f``.
 
     No terminations: episodes end by the time limit of the registration (20 steps).
 
@@ -41,8 +51,9 @@ class StitchEnv(gym.Env):
         probability 1/2, the data's start distribution). ``reset(options={"start": ...})`` overrides it.
     :param step_size: largest move per step along each axis (an action of 1 moves this far)
     :param start_noise: half-width of the uniform noise on the start position
-    :param goal_radius: distance within which the point is at ``c`` or ``e``
+    :param goal_radius: distance within which the point is at ``c``, ``e`` or ``f``
     :param c_reward: reward per step at ``c`` (``e`` pays 1)
+    :param f_reward: reward per step at the dead end ``f``
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
@@ -54,6 +65,7 @@ class StitchEnv(gym.Env):
         start_noise: float = 0.05,
         goal_radius: float = 0.3,
         c_reward: float = 0.1,
+        f_reward: float = 0.25,
     ) -> None:
         super().__init__()
         if start not in ("a", "d", "both"):
@@ -63,6 +75,7 @@ class StitchEnv(gym.Env):
         self.start_noise = start_noise
         self.goal_radius = goal_radius
         self.c_reward = c_reward
+        self.f_reward = f_reward
         self.observation_space = spaces.Box(-1.5, 1.5, shape=(2,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self._position = POINT_A.copy()
@@ -86,8 +99,9 @@ class StitchEnv(gym.Env):
         self._position = np.clip(self._position + self.step_size * action, -1.5, 1.5)
         at_e = bool(np.linalg.norm(self._position - POINT_E) <= self.goal_radius)
         at_c = bool(np.linalg.norm(self._position - POINT_C) <= self.goal_radius)
-        reward = 1.0 if at_e else (self.c_reward if at_c else 0.0)
-        return self._obs(), reward, False, False, {"success": at_e, "at_c": at_c}
+        at_f = bool(np.linalg.norm(self._position - POINT_F) <= self.goal_radius)
+        reward = 1.0 if at_e else (self.c_reward if at_c else (self.f_reward if at_f else 0.0))
+        return self._obs(), reward, False, False, {"success": at_e, "at_c": at_c, "at_f": at_f}
 
 
 def register_stitch_env() -> None:
@@ -129,7 +143,10 @@ def make_stitch_dataset(
     n_ref_episodes: int = 20,
 ) -> minari.MinariDataset:
     """
-    Make the stitching dataset: a->b->c and d->b->e trajectories only, each start with probability 1/2.
+    Make the stitching dataset: a->b->c, a->f and d->b->e trajectories only.
+
+    Starts ``a`` and ``d`` have probability 1/2 each; from ``a`` the trajectory goes a->b->c or a->f with
+    probability 1/2 each (so 1/4, 1/4 and 1/2 of the episodes).
 
     The data env spec is ``sb3_adt/Stitch-v0`` with ``start="both"``; the evaluation env is
     ``sb3_adt/Stitch-v0`` (start ``a``). Reference scores on the evaluation env: min = random actions,
@@ -153,14 +170,19 @@ def make_stitch_dataset(
     episodes = []
     for episode in range(n_episodes):
         obs, info = env.reset(seed=seed if episode == 0 else None)
-        end = POINT_C if info["start"] == "a" else POINT_E
-        passed_b = False
+        if info["start"] == "d":
+            waypoint, end = POINT_B, POINT_E
+        elif rng.random() < 0.5:
+            waypoint, end = POINT_B, POINT_C
+        else:
+            waypoint, end = None, POINT_F
+        passed_b = waypoint is None
         observations, actions, rewards = [obs], [], []
         done, truncated = False, False
         while not done:
             position = obs.astype(np.float64)
             passed_b = passed_b or np.linalg.norm(position - POINT_B) <= 0.15 or position[0] >= POINT_B[0]
-            action = _towards(position, end if passed_b else POINT_B, step_size)
+            action = _towards(position, end if passed_b else waypoint, step_size)
             action = np.clip(action + action_noise * rng.standard_normal(2), -1.0, 1.0).astype(np.float32)
             obs, reward, terminated, truncated, _ = env.step(action)
             observations.append(obs)
@@ -186,8 +208,9 @@ def make_stitch_dataset(
     ref_min = evaluate_returns(eval_env, None, n_ref_episodes, seed=seed + 1)
     ref_max = evaluate_returns(eval_env, stitched_policy, n_ref_episodes, seed=seed + 2)
     description = (
-        "Stitching task (ADT paper's a->b->c / d->b->e): a->b->c trajectories (0.1 per step at c) and "
-        "d->b->e trajectories (1 per step at e), scripted with Gaussian action noise std "
+        "Stitching task (ADT paper's a->b->c / d->b->e): a->b->c trajectories (0.1 per step at c), a->f "
+        "trajectories to a dead end (0.25 per step at f, the best return from a in the data) and d->b->e "
+        "trajectories (1 per step at e), scripted with Gaussian action noise std "
         f"{action_noise}; evaluation starts at a, where only stitching reaches e. {n_episodes} episodes of "
         f"{STITCH_EPISODE_STEPS} steps, truncations only. Reference scores over {n_ref_episodes} episodes: "
         f"random actions (min), the stitched scripted policy (max). Seed {seed}."
@@ -199,7 +222,7 @@ def make_stitch_dataset(
         eval_env=eval_env,
         ref_min_score=float(ref_min.mean()),
         ref_max_score=float(ref_max.mean()),
-        algorithm_name="scripted a->b->c and d->b->e with action noise",
+        algorithm_name="scripted a->b->c, a->f and d->b->e with action noise",
         description=description,
         num_episodes_average_score=n_ref_episodes,
         overwrite=overwrite,

@@ -38,6 +38,9 @@ class VADT(OfflineAlgorithm):
     :param value_prompt_scale: the prompt is ``V(s) * value_prompt_scale`` (paper: 0.001 MuJoCo, 1.0 otherwise)
     :param train_prompt: ``"v"`` (the paper) or ``"q"`` (the authors' code trains on Q(s, a) and evaluates on V(s))
     :param low_level_loss: ``"awr"`` (ADT) or ``"regression"`` (DT's loss with the value prompt, an ablation)
+    :param prompt: ``"value"`` (V-ADT) or ``"none"`` (the transformer trained with AWR alone, an ablation)
+    :param tokens_per_step: 2 (``[prompt ; state]`` and action, the paper's choice) or 3 (a separate prompt token,
+        DT's tokenization, an ablation)
     :param weight_clip: upper bound of the AWR weights
     :param gamma: discount factor of the critic
     :param expectile: IQL expectile tau (0.7 MuJoCo, 0.9 AntMaze)
@@ -66,6 +69,8 @@ class VADT(OfflineAlgorithm):
         value_prompt_scale: float = 1.0,
         train_prompt: str = "v",
         low_level_loss: str = "awr",
+        prompt: str = "value",
+        tokens_per_step: int = 2,
         weight_clip: float = 100.0,
         gamma: float = 0.99,
         expectile: float = 0.7,
@@ -81,6 +86,8 @@ class VADT(OfflineAlgorithm):
         self.value_prompt_scale = value_prompt_scale
         self.train_prompt = train_prompt
         self.low_level_loss = low_level_loss
+        self.prompt = prompt
+        self.tokens_per_step = tokens_per_step
         self.weight_clip = weight_clip
         self.gamma = gamma
         self.expectile = expectile
@@ -98,6 +105,8 @@ class VADT(OfflineAlgorithm):
             **super()._policy_kwargs(),
             "value_prompt_scale": self.value_prompt_scale,
             "train_prompt": self.train_prompt,
+            "prompt": self.prompt,
+            "tokens_per_step": self.tokens_per_step,
             "critic_kwargs": dict(
                 net_arch=self.critic_net_arch, learning_rate=self.critic_learning_rate, gamma=self.gamma,
                 tau=self.expectile, polyak=self.critic_polyak,

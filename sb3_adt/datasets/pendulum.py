@@ -5,8 +5,8 @@ from __future__ import annotations
 import gymnasium as gym
 import minari
 import numpy as np
-from minari.data_collector import EpisodeBuffer
-from minari.storage import get_dataset_path
+
+from sb3_adt.datasets._writer import check_can_write, evaluate_returns, make_episode_buffer, write_dataset
 
 DEFAULT_ID = "sb3_adt/pendulum-mixed-v0"
 
@@ -41,52 +41,42 @@ def make_pendulum_dataset(
     :param seed: seed of the env resets and of the noise
     :param overwrite: replace an existing dataset with this id
     """
-    if get_dataset_path(dataset_id).exists():
-        if not overwrite:
-            raise FileExistsError(
-                f"Dataset '{dataset_id}' already exists in the Minari storage; pass overwrite=True to replace it."
-            )
-        minari.delete_dataset(dataset_id)
+    check_can_write(dataset_id, overwrite)
     env = gym.make("Pendulum-v1")
     rng = np.random.default_rng(seed)
     low, high = env.action_space.low, env.action_space.high
-
-    def rollout(ep_seed: int, noise: float, random_policy: bool = False) -> EpisodeBuffer:
-        obs, _ = env.reset(seed=ep_seed)
-        observations, actions, rewards, terms, truncs = [obs], [], [], [], []
+    episodes = []
+    for episode in range(n_episodes):
+        noise = rng.uniform(0.0, max_noise)
+        obs, _ = env.reset(seed=seed * 100_003 + episode)
+        observations, actions, rewards, truncations = [obs], [], [], []
         done = False
         while not done:
-            if random_policy:
-                action = rng.uniform(low, high).astype(np.float32)
-            else:
-                action = np.clip(swing_up_action(obs) + noise * rng.standard_normal(1), low, high).astype(np.float32)
+            action = np.clip(swing_up_action(obs) + noise * rng.standard_normal(1), low, high).astype(np.float32)
             obs, reward, terminated, truncated, _ = env.step(action)
             observations.append(obs)
             actions.append(action)
             rewards.append(float(reward))
-            terms.append(bool(terminated))
-            truncs.append(bool(truncated))
+            truncations.append(bool(truncated))
             done = terminated or truncated
-        return EpisodeBuffer(
-            observations=np.asarray(observations, dtype=np.float32), actions=np.asarray(actions),
-            rewards=rewards, terminations=terms, truncations=truncs, infos={},
-        )  # fmt: skip
-
-    buffers = [rollout(seed * 100_003 + i, rng.uniform(0.0, max_noise)) for i in range(n_episodes)]
-    ref_seeds = range(10**6, 10**6 + 5)
-    ref_min = float(np.mean([sum(rollout(s, 0.0, random_policy=True).rewards) for s in ref_seeds]))
-    ref_max = float(np.mean([sum(rollout(s, 0.0).rewards) for s in ref_seeds]))
-    return minari.create_dataset_from_buffers(
-        dataset_id=dataset_id,
-        buffer=buffers,
+        episodes.append(make_episode_buffer(
+            episode, np.stack(observations), np.stack(actions), np.asarray(rewards), np.zeros(len(rewards), bool),
+            np.asarray(truncations), seed=seed * 100_003 + episode,
+        ))  # fmt: skip
+    n_ref = 5
+    ref_min = evaluate_returns(env, None, n_ref, seed=10**6 + seed).mean()
+    ref_max = evaluate_returns(env, swing_up_action, n_ref, seed=10**6 + seed).mean()
+    return write_dataset(
+        dataset_id,
+        episodes,
         env="Pendulum-v1",
         eval_env="Pendulum-v1",
-        algorithm_name="swing-up controller with per-episode Gaussian action noise",
-        author="sb3_adt",
-        author_email="sb3_adt@users.noreply.github.com",
-        code_permalink="https://github.com/sb3-adt/sb3_adt/tree/main/sb3_adt/datasets/pendulum.py",
         ref_min_score=ref_min,
         ref_max_score=ref_max,
-        description="Pendulum-v1, swing-up controller with per-episode noise std uniform in [0, max_noise].",
-        data_format="hdf5",
+        algorithm_name="swing-up controller with per-episode Gaussian action noise",
+        description=f"Pendulum-v1, swing-up controller with per-episode noise std uniform in [0, {max_noise}]. "
+        f"{n_episodes} episodes of 200 steps, truncations only. Reference scores over {n_ref} episodes: random "
+        "actions (min), the noiseless controller (max).",
+        num_episodes_average_score=n_ref,
+        overwrite=overwrite,
     )

@@ -25,7 +25,7 @@ RECIPES: dict[str, str] = {
     "sb3_adt/pointmaze-<maze>-diverse-v0",
     "mujoco": "MuJoCo v5 (hopper/walker2d/halfcheetah) from SB3 policies: medium, expert, medium-replay, "
     "medium-expert -> sb3_adt/<env>-<level>-v0",
-    "stitch": "tiny stitching task (a->b->c / d->b->e) on sb3_adt/Stitch-v0 -> sb3_adt/stitch-v0",
+    "stitch": "tiny stitching task (a->b->c, a->f, d->b->e) on sb3_adt/Stitch-v0 -> sb3_adt/stitch-v0",
     "pendulum": "Pendulum-v1, swing-up controller with per-episode action noise -> sb3_adt/pendulum-mixed-v0",
 }
 

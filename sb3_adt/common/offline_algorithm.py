@@ -14,12 +14,16 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback, ProgressBarCallback
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import check_for_correct_spaces, configure_logger
-from stable_baselines3.common.vec_env.patch_gym import _convert_space
 
 from sb3_adt.common.datasets import OfflineData
 from sb3_adt.common.losses import weighted_regression
 from sb3_adt.common.policies import HierarchicalTransformerPolicy
 from sb3_adt.common.samplers import SegmentSampler, TransitionSampler
+
+ENV_HINT = (
+    "Pass an env of the task the dataset was collected on (for a Minari dataset: "
+    "dataset.recover_environment(eval_env=True))."
+)
 
 SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
 
@@ -179,10 +183,7 @@ class OfflineAlgorithm(BaseAlgorithm):
         try:
             check_for_correct_spaces(env, observation_space, action_space)
         except ValueError as error:
-            raise ValueError(
-                f"The env does not match the model/dataset: {error}. Pass an env of the task the dataset was "
-                "collected on (for a Minari dataset: dataset.recover_environment(eval_env=True))."
-            ) from None
+            raise ValueError(f"The env does not match the model/dataset: {error}. {ENV_HINT}") from None
 
     def set_dataset(self, dataset: str | minari.MinariDataset | OfflineData, download: bool = False) -> None:
         """Attach a dataset to a loaded model to train it further; its spaces must match the model's."""
@@ -211,16 +212,13 @@ class OfflineAlgorithm(BaseAlgorithm):
         :param device: device to load the model on
         :param dataset: optional dataset to continue training on
         """
-        if env is not None:
-            from stable_baselines3.common.save_util import load_from_zip_file
-
-            data, _, _ = load_from_zip_file(path, device="cpu", load_data=True)
-            if hasattr(path, "seek"):
-                path.seek(0)
-            if data is not None:
-                env = cls._wrap_env(env, data.get("verbose", 0))
-                cls._check_env(env, _convert_space(data["observation_space"]), _convert_space(data["action_space"]))
-        model = super().load(path, env=env, device=device, **kwargs)
+        try:
+            model = super().load(path, env=env, device=device, **kwargs)
+        except ValueError as error:
+            # SB3 checks the spaces before it builds anything; only the wording is ours.
+            if "spaces do not match" not in str(error):
+                raise
+            raise ValueError(f"The env does not match the model/dataset: {error}. {ENV_HINT}") from None
         if dataset is not None:
             model.set_dataset(dataset)
         return model

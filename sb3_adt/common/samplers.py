@@ -163,6 +163,18 @@ def hindsight_subgoal_rows(rows: np.ndarray, last_rows: np.ndarray, way_steps: i
     return np.minimum(rows + way_steps, last_rows[rows])
 
 
+def check_goal_sampling(way_steps: int, p_curr: float, p_traj: float, p_random: float, gamma: float) -> np.ndarray:
+    """Validate HIQL's goal-sampling arguments; return the probabilities (current, trajectory, random)."""
+    probs = np.array([p_curr, p_traj, p_random], dtype=np.float64)
+    if np.any(probs < 0) or abs(probs.sum() - 1.0) > 1e-6:
+        raise ValueError(f"p_curr, p_traj and p_random must be non-negative and sum to 1, got {probs.tolist()}")
+    if not 0.0 < gamma < 1.0:
+        raise ValueError(f"gamma must be in (0, 1) for the geometric goal offset, got {gamma}")
+    if way_steps < 1:
+        raise ValueError(f"way_steps must be at least 1, got {way_steps}")
+    return probs
+
+
 class GoalSampler:
     """
     HIQL's goal relabeling: transitions with a goal, its success reward and mask, and the hindsight subgoal.
@@ -213,13 +225,7 @@ class GoalSampler:
         device: th.device | str = "cpu",
         seed: int | None = None,
     ) -> None:
-        probs = np.array([p_curr, p_traj, p_random], dtype=np.float64)
-        if np.any(probs < 0) or abs(probs.sum() - 1.0) > 1e-6:
-            raise ValueError(f"p_curr, p_traj and p_random must be non-negative and sum to 1, got {probs.tolist()}")
-        if not 0.0 < gamma < 1.0:
-            raise ValueError(f"gamma must be in (0, 1) for the geometric goal offset, got {gamma}")
-        if way_steps < 1:
-            raise ValueError(f"way_steps must be at least 1, got {way_steps}")
+        probs = check_goal_sampling(way_steps, p_curr, p_traj, p_random, gamma)
         to = lambda x: th.as_tensor(x, dtype=th.float32, device=device)  # noqa: E731
         self.observations, self.next_observations = to(observations), to(next_observations)
         self.goals, self.subgoal_points = to(goals), to(subgoal_points)

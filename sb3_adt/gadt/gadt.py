@@ -13,7 +13,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from sb3_adt.common.datasets import OfflineData
 from sb3_adt.common.losses import awr_weights
 from sb3_adt.common.offline_algorithm import OfflineAlgorithm
-from sb3_adt.common.samplers import GoalSampler, episode_last_rows, hindsight_subgoal_rows
+from sb3_adt.common.samplers import GoalSampler, check_goal_sampling, episode_last_rows, hindsight_subgoal_rows
 from sb3_adt.gadt.policies import GADTPolicy, check_goal_space
 
 
@@ -103,11 +103,8 @@ class GADT(OfflineAlgorithm):
             raise ValueError(f"low_level_loss must be 'awr' or 'regression', got {low_level_loss!r}")
         if prompt_space not in ("observation", "goal"):
             raise ValueError(f"prompt_space must be 'observation' or 'goal', got {prompt_space!r}")
-        if way_steps < 1:
-            raise ValueError(f"way_steps must be at least 1, got {way_steps}")
-        probs = np.array([p_curr, p_traj, p_random])
-        if np.any(probs < 0) or abs(probs.sum() - 1.0) > 1e-6:
-            raise ValueError(f"p_curr, p_traj and p_random must be non-negative and sum to 1, got {probs.tolist()}")
+        # Checked here too so that bad arguments fail at construction, not at the first learn().
+        check_goal_sampling(way_steps, p_curr, p_traj, p_random, gamma)
         self.way_steps = way_steps
         self.beta = beta
         self.prompt_space = prompt_space

@@ -3,11 +3,14 @@ The main job on its embedded default: make a small Pendulum-v1 dataset locally (
 CPU-sized (a few minutes on 2 cores), evaluate it with SB3's ``evaluate_policy``, print the score and save the zip.
 
     python -m sb3_adt [--critic-steps N] [--steps N] [--out DIR]
+    python -m sb3_adt info MODEL.zip [--json]     # a saved model's seed, dataset, counters and package versions
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 import time
 from pathlib import Path
 
@@ -21,8 +24,31 @@ from sb3_adt import VADT
 from sb3_adt.datasets.pendulum import DEFAULT_ID, make_pendulum_dataset
 
 
-def main(argv: list[str] | None = None) -> float:
-    parser = argparse.ArgumentParser(prog="python -m sb3_adt", description=__doc__.split("\n\n")[0])
+def info(argv: list[str]) -> None:
+    """``python -m sb3_adt info MODEL.zip``: print the metadata of a saved model without loading it."""
+    from sb3_adt.common.save_util import format_model_info, model_info
+
+    parser = argparse.ArgumentParser(prog="python -m sb3_adt info", description=info.__doc__)
+    parser.add_argument("path", help="a model zip written by model.save")
+    parser.add_argument("--json", action="store_true", help="print the metadata as JSON")
+    args = parser.parse_args(argv)
+    try:
+        metadata = model_info(args.path)
+    except (OSError, ValueError) as error:
+        parser.exit(1, f"error: {error}\n")
+    print(json.dumps(metadata, indent=2) if args.json else format_model_info(metadata))
+
+
+def main(argv: list[str] | None = None) -> float | None:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["info"]:
+        info(argv[1:])
+        return None
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_adt",
+        description=__doc__.split("\n\n")[0],
+        epilog="python -m sb3_adt info MODEL.zip shows a saved model's metadata.",
+    )
     parser.add_argument("--dataset", default=DEFAULT_ID, help="Minari dataset id (made locally if it is the default)")
     parser.add_argument("--critic-steps", type=int, default=10_000, help="IQL critic pretraining steps")
     parser.add_argument("--steps", type=int, default=6_000, help="transformer gradient steps")

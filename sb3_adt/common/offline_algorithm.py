@@ -2,8 +2,15 @@
 
 from __future__ import annotations
 
+import base64
+import io
+import os
+import pathlib
+import secrets
 import sys
 import time
+import zipfile
+from collections.abc import Iterable
 from typing import Any, TypeVar
 
 import minari
@@ -15,6 +22,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Conve
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import check_for_correct_spaces, configure_logger
 
+from sb3_adt.common import save_util
 from sb3_adt.common.datasets import OfflineData
 from sb3_adt.common.losses import weighted_regression
 from sb3_adt.common.policies import HierarchicalTransformerPolicy
@@ -34,6 +42,14 @@ class OfflineProgressBarCallback(ProgressBarCallback):
     def _on_step(self) -> bool:
         self.pbar.update(1)
         return True
+
+
+def _encode_rng(state: th.Tensor) -> str:
+    return base64.b64encode(state.cpu().numpy().tobytes()).decode()
+
+
+def _decode_rng(text: str) -> th.Tensor:
+    return th.frombuffer(bytearray(base64.b64decode(text)), dtype=th.uint8)
 
 
 def _check_action_space(action_space: spaces.Space, source: str) -> None:
@@ -80,6 +96,8 @@ class OfflineAlgorithm(BaseAlgorithm):
     """
 
     policy: HierarchicalTransformerPolicy
+    # The random state read by ``load``, applied by the next ``learn`` (see _get_rng_state).
+    _pending_rng_state: dict | None = None
 
     def __init__(
         self,
@@ -170,7 +188,7 @@ class OfflineAlgorithm(BaseAlgorithm):
             self.policy.set_state_normalization(*self.data.state_stats())
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "data", "_segment_sampler"]
+        return [*super()._excluded_save_params(), "data", "_segment_sampler", "_pending_rng_state"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer", *self._critic_optimizer_names()], []
@@ -195,10 +213,109 @@ class OfflineAlgorithm(BaseAlgorithm):
             )
         self.data, self._segment_sampler = data, None
 
+    # ---- saving and loading ---------------------------------------------------------------------------------
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """
+        Save the model to a zip file; an interrupted or failed save leaves a previous file at ``path`` whole.
+
+        The zip is written to ``<path>.tmp-<random>`` in the same folder and renamed onto ``path`` once complete
+        (a stream gets the bytes only once the zip is complete). Besides SB3's contents (the policy with its
+        critic, the optimizers of the transformer and of the critic, the counters ``num_timesteps``,
+        ``_n_updates``, ``_critic_num_timesteps`` and ``critic_pretrained``) it holds the random state that
+        training continues from (torch's generator, which drives dropout, and the segment sampler's), so that
+        ``load`` then ``learn(..., reset_num_timesteps=False)`` resumes exactly (see :meth:`learn`), and
+        ``sb3_adt.json``: the seed, the dataset id, the counters and the package versions
+        (:func:`~sb3_adt.common.save_util.model_info` shows them).
+
+        :param path: the file (``.zip`` is appended when it has no suffix, as in SB3), or a binary stream
+        :param exclude: names of parameters to exclude in addition to the default ones
+        :param include: names of parameters that might be excluded but should be included anyway
+        """
+        self._rng_state = self._get_rng_state()
+        try:
+            if isinstance(path, (str, pathlib.Path)):
+                self._save_atomically(pathlib.Path(path), exclude, include)
+            else:
+                buffer = io.BytesIO()
+                self._write_zip(buffer, exclude, include)
+                path.write(buffer.getvalue())
+        finally:
+            del self._rng_state
+
+    def _save_atomically(
+        self, path: pathlib.Path, exclude: Iterable[str] | None, include: Iterable[str] | None
+    ) -> None:
+        if path.suffix == "":
+            path = pathlib.Path(f"{path}.zip")
+        if path.is_dir():
+            raise IsADirectoryError(
+                f"Cannot save to '{path}': it is a folder. Pass a file path such as {path / 'model.zip'}."
+            )
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.tmp-{secrets.token_hex(4)}")
+        # Mode 0o666 lets the umask set the permissions, as for a file made by open(path, "wb").
+        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o666)
+        try:
+            with os.fdopen(fd, "w+b") as file:
+                self._write_zip(file, exclude, include)
+                file.flush()
+                # On disk before the rename, so that a crash cannot leave an empty file under the final name.
+                os.fsync(file.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+
+    def _write_zip(self, file: io.BufferedIOBase, exclude: Iterable[str] | None, include: Iterable[str] | None) -> None:
+        super().save(file, exclude=exclude, include=include)
+        save_util.add_metadata(file, self._metadata())
+
+    def _metadata(self) -> dict[str, Any]:
+        """The contents of the zip's ``sb3_adt.json``."""
+        return {
+            "format": save_util.METADATA_FORMAT,
+            "algorithm": type(self).__name__,
+            "algorithm_class": f"{type(self).__module__}.{type(self).__qualname__}",
+            "seed": None if self.seed is None else int(self.seed),
+            "dataset_id": getattr(self, "dataset_id", None),
+            "num_timesteps": int(self.num_timesteps),
+            "n_updates": int(self._n_updates),
+            "critic_pretrained": bool(self.critic_pretrained),
+            "critic_num_timesteps": int(self._critic_num_timesteps),
+            "versions": save_util.package_versions(),
+        }
+
+    def _get_rng_state(self) -> dict[str, Any]:
+        """
+        The random state training continues from, JSON-serializable (it is saved in the zip's ``data``): torch's
+        generator (dropout) and the segment sampler's. The critic's sampler is not needed: pretraining runs
+        whole within one ``learn``, before any callback can save.
+        """
+        if self._pending_rng_state is not None:
+            return self._pending_rng_state  # Loaded and not trained since.
+        state: dict[str, Any] = {"torch": _encode_rng(th.get_rng_state())}
+        if self.device.type == "cuda":
+            state["torch_cuda"] = _encode_rng(th.cuda.get_rng_state(self.device))
+        sampler = self._segment_sampler
+        state["segment_sampler"] = None if sampler is None else sampler.get_rng_state()
+        return state
+
+    def _restore_torch_rng_state(self, state: dict[str, Any]) -> None:
+        # Global, as the reseeding in SB3's load is: dropout draws from torch's default generator.
+        th.set_rng_state(_decode_rng(state["torch"]))
+        if "torch_cuda" in state and self.device.type == "cuda":
+            th.cuda.set_rng_state(_decode_rng(state["torch_cuda"]), self.device)
+
     @classmethod
     def load(  # type: ignore[override]
         cls: type[SelfOfflineAlgorithm],
-        path: Any,
+        path: str | pathlib.Path | io.BufferedIOBase,
         env: GymEnv | None = None,
         device: th.device | str = "auto",
         dataset: str | minari.MinariDataset | OfflineData | None = None,
@@ -207,18 +324,32 @@ class OfflineAlgorithm(BaseAlgorithm):
         """
         Load a model from a zip file; no dataset is needed to predict, pass ``dataset`` to train further.
 
-        :param path: path to the zip file
+        The file is checked first and only read: a missing file, a file that is not a zip, a truncated or
+        corrupted zip, a zip that is not an sb3_adt model or that holds another algorithm's model (a GADT zip
+        given to ``VADT.load``) are errors that name the file and the problem. The random state saved with the
+        model is restored by the next ``learn`` (whatever runs in between), so that training resumes exactly.
+
+        :param path: path to the zip file (``.zip`` is tried when missing), or a binary stream
         :param env: optional evaluation env; its spaces must match the saved model's
         :param device: device to load the model on
         :param dataset: optional dataset to continue training on
+        :param kwargs: see SB3's ``BaseAlgorithm.load`` (``custom_objects``, ``print_system_info``, ...)
         """
+        save_util.check_model_file(path, cls)
         try:
             model = super().load(path, env=env, device=device, **kwargs)
         except ValueError as error:
+            if isinstance(error.__cause__, zipfile.BadZipFile):
+                # The zip's directory was whole (checked above): a member's bytes are damaged.
+                name = save_util.resolve_load_path(path) if isinstance(path, (str, pathlib.Path)) else path
+                raise ValueError(
+                    f"'{name}' is corrupted: {error.__cause__}. Copy it again, or load an earlier checkpoint."
+                ) from None
             # SB3 checks the spaces before it builds anything; only the wording is ours.
             if "spaces do not match" not in str(error):
                 raise
             raise ValueError(f"The env does not match the model/dataset: {error}. {ENV_HINT}") from None
+        model._pending_rng_state = model.__dict__.pop("_rng_state", None)
         if dataset is not None:
             model.set_dataset(dataset)
         return model
@@ -385,6 +516,20 @@ class OfflineAlgorithm(BaseAlgorithm):
         Train the low-level transformer for ``total_timesteps`` gradient steps (after the critic pretraining,
         the first time only).
 
+        A learning-rate schedule is called with SB3's progress ``1 - num_timesteps / total``, where ``total`` is
+        the end of this call (``num_timesteps + total_timesteps`` with ``reset_num_timesteps=False``); the linear
+        warm-up counts ``_n_updates``.
+
+        Exact resume: a model saved after N steps (by ``save``, or by a ``CheckpointCallback``), loaded with
+        ``load(path, dataset=...)`` and trained on with ``learn(M, reset_num_timesteps=False)`` ends with the same
+        weights, optimizer states and counters, bit for bit on CPU, as one ``learn(N + M)`` with the same seed
+        and dataset. Nothing is redrawn: the critic is restored, not pretrained again, the relabeled segments are
+        recomputed from it, and the samplers and torch's generator continue from their saved states. This needs
+        the same learning rate at every step in both runs: always true of a constant learning rate (the default),
+        and with a schedule only when the checkpoint comes from that ``learn(N + M)`` call (a separate
+        ``learn(N)`` computes its progress over N steps). On CUDA, bitwise equality also needs deterministic
+        kernels (``torch.use_deterministic_algorithms``).
+
         :param total_timesteps: gradient steps of the transformer
         :param callback: callback(s) called after every gradient step
         :param log_interval: gradient steps between two logger dumps
@@ -396,13 +541,20 @@ class OfflineAlgorithm(BaseAlgorithm):
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
+        # A loaded model continues from its saved random state, whatever ran since load.
+        resumed, self._pending_rng_state = self._pending_rng_state, None
+        if resumed is not None:
+            self._restore_torch_rng_state(resumed)
         if not self.critic_pretrained:
             self.pretrain_critic(progress_bar)
         if self._segment_sampler is None:
             self._segment_sampler = self._make_segment_sampler()
+            if resumed is not None and resumed.get("segment_sampler") is not None:
+                self._segment_sampler.set_rng_state(resumed["segment_sampler"])
         # Callbacks start after the critic so that the progress bar and timers measure the transformer alone.
         callback.on_training_start(locals(), globals())
         while self.num_timesteps < total_timesteps:
+            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
             logs = self.train_step()
             self.num_timesteps += 1
             callback.update_locals(locals())

@@ -28,7 +28,21 @@ class SegmentBatch(NamedTuple):
     indices: np.ndarray  # (B, K) dataset rows (padding points at the episode's last row)
 
 
-class TransitionSampler:
+class _SamplerRng:
+    """The state of a sampler's own generator, so that a saved model resumes the same draws (see ``save``)."""
+
+    rng: np.random.Generator
+
+    def get_rng_state(self) -> dict:
+        """The generator's ``bit_generator.state``: a dict of plain ints and strings (JSON-serializable)."""
+        return self.rng.bit_generator.state
+
+    def set_rng_state(self, state: dict) -> None:
+        """Continue the draws from a state returned by :meth:`get_rng_state`."""
+        self.rng.bit_generator.state = state
+
+
+class TransitionSampler(_SamplerRng):
     """
     Uniform transitions for the critics.
 
@@ -66,7 +80,7 @@ class TransitionSampler:
         )
 
 
-class SegmentSampler:
+class SegmentSampler(_SamplerRng):
     """
     Segments of ``context_len`` consecutive steps for the transformer.
 
@@ -175,7 +189,7 @@ def check_goal_sampling(way_steps: int, p_curr: float, p_traj: float, p_random: 
     return probs
 
 
-class GoalSampler:
+class GoalSampler(_SamplerRng):
     """
     HIQL's goal relabeling: transitions with a goal, its success reward and mask, and the hindsight subgoal.
 

@@ -17,7 +17,7 @@ from stable_baselines3.common.callbacks import CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
-from sb3_adt import GADT, VADT
+from sb3_adt import DT, GADT, IQL, VADT
 from sb3_adt.__main__ import main
 from sb3_adt.common.save_util import METADATA_FILE, format_model_info, model_info, package_versions
 
@@ -26,6 +26,8 @@ DATASET = "test/pendulum-mixed-v0"
 SMALL = dict(context_len=5, batch_size=16, warmup_steps=5, critic_steps=50, critic_batch_size=64,
              reward_scale=0.1, policy_kwargs=dict(d_model=32, n_layers=1), seed=0)  # fmt: skip
 N, M = 10, 10
+GADT_SMALL = dict(way_steps=5, critic_steps=20, batch_size=8, context_len=5, critic_net_arch=[16],
+                  policy_kwargs=dict(d_model=16, n_layers=1), seed=0)  # fmt: skip
 
 
 def differing(a, b) -> list[str]:
@@ -58,6 +60,19 @@ def differing(a, b) -> list[str]:
 
 def critic_state(model) -> dict[str, th.Tensor]:
     return {key: value.clone() for key, value in model.policy.critic.state_dict().items()}
+
+
+@pytest.fixture(scope="module")
+def umaze_dataset(minari_root):
+    """Three short random PointMaze episodes (goal dict observations), for G-ADT."""
+    import gymnasium_robotics  # noqa: F401
+
+    from helpers import make_dataset, random_rollouts
+
+    dataset_id = "test/umaze-save-load-v0"
+    if dataset_id not in minari.list_local_datasets():
+        make_dataset(dataset_id, "PointMaze_UMaze-v3", random_rollouts("PointMaze_UMaze-v3", 3, 15, seed=7))
+    return dataset_id
 
 
 @pytest.fixture(scope="module")
@@ -149,6 +164,23 @@ def test_separate_learn_calls_with_a_save_between_give_the_weights_of_one_run(re
     resumed = VADT.load(tmp_path / "first.zip", dataset=DATASET)
     VADT(dataset=DATASET, **{**SMALL, "seed": 5})  # reseeds torch's global generator between load and learn
     resumed.learn(M, reset_num_timesteps=False)
+    assert differing(resumed, model) == []
+
+
+@pytest.mark.parametrize("algorithm", [GADT, DT, IQL], ids=lambda cls: cls.__name__)
+def test_every_algorithm_resumes_exactly(algorithm, pendulum_dataset, umaze_dataset, tmp_path):
+    """G-ADT (HIQL critic, goal sampler), DT (no critic) and IQL (MLP actor) resume like V-ADT."""
+    dataset, kwargs = {
+        GADT: (umaze_dataset, GADT_SMALL),
+        DT: (DATASET, dict(context_len=5, batch_size=16, warmup_steps=5, policy_kwargs=dict(d_model=16, n_layers=1),
+                           seed=0)),
+        IQL: (DATASET, dict(critic_steps=20, batch_size=16, seed=0)),
+    }[algorithm]  # fmt: skip
+    model = algorithm(dataset=dataset, **kwargs)
+    model.learn(2 * N, callback=CheckpointCallback(save_freq=N, save_path=str(tmp_path), name_prefix="model"))
+    resumed = algorithm.load(tmp_path / f"model_{N}_steps.zip", dataset=dataset)
+    th.rand(100)
+    resumed.learn(N, reset_num_timesteps=False)
     assert differing(resumed, model) == []
 
 
@@ -274,17 +306,9 @@ def test_load_of_a_stable_baselines3_zip(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def gadt_zip(minari_root, tmp_path_factory):
-    import gymnasium_robotics  # noqa: F401
-
-    from helpers import make_dataset, random_rollouts
-
-    dataset_id = "test/umaze-save-load-v0"
-    if dataset_id not in minari.list_local_datasets():
-        make_dataset(dataset_id, "PointMaze_UMaze-v3", random_rollouts("PointMaze_UMaze-v3", 3, 15, seed=7))
+def gadt_zip(umaze_dataset, tmp_path_factory):
     path = tmp_path_factory.mktemp("gadt") / "gadt.zip"
-    GADT(dataset=dataset_id, way_steps=5, critic_steps=1, batch_size=8, critic_net_arch=[16],
-         policy_kwargs=dict(d_model=16, n_layers=1)).save(path)  # fmt: skip
+    GADT(dataset=umaze_dataset, **{**GADT_SMALL, "critic_steps": 1}).save(path)
     return path
 
 

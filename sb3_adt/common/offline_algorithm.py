@@ -335,15 +335,16 @@ class OfflineAlgorithm(BaseAlgorithm):
         :param dataset: optional dataset to continue training on
         :param kwargs: see SB3's ``BaseAlgorithm.load`` (``custom_objects``, ``print_system_info``, ...)
         """
+        if isinstance(path, (str, pathlib.Path)):
+            path = save_util.resolve_load_path(path)  # the file checked is the file SB3 reads
         save_util.check_model_file(path, cls)
         try:
             model = super().load(path, env=env, device=device, **kwargs)
         except ValueError as error:
             if isinstance(error.__cause__, zipfile.BadZipFile):
                 # The zip's directory was whole (checked above): a member's bytes are damaged.
-                name = save_util.resolve_load_path(path) if isinstance(path, (str, pathlib.Path)) else path
                 raise ValueError(
-                    f"'{name}' is corrupted: {error.__cause__}. Copy it again, or load an earlier checkpoint."
+                    f"'{path}' is corrupted: {error.__cause__}. Copy it again, or load an earlier checkpoint."
                 ) from None
             # SB3 checks the spaces before it builds anything; only the wording is ours.
             if "spaces do not match" not in str(error):

@@ -6,8 +6,10 @@ PY := $(VENV)/bin/python
 # Elsewhere, e.g.: make TORCH_INSTALL="torch --index-url https://download.pytorch.org/whl/cpu"
 TORCH_INSTALL ?= torch==2.13.0
 PYTEST_WORKERS ?= 2
+# Arguments of the training benchmark, e.g. make bench BENCH_ARGS="--threads 1 --quick"
+BENCH_ARGS ?=
 
-.PHONY: install demo test test-slow lint bench clean
+.PHONY: install demo test test-slow lint bench bench-deps clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -31,7 +33,13 @@ lint: install
 	$(VENV)/bin/ruff check .
 
 bench: install
-	$(PY) benchmarks/bench_actor.py
+	$(PY) benchmarks/bench_training.py $(BENCH_ARGS)
+
+# d3rlpy, the benchmark's optional reference. Without deps: d3rlpy 2.8.1 pins gymnasium==1.0.0, and sb3_adt keeps its
+# own gymnasium; these are the packages importing d3rlpy needs (gym only for its spaces, scikit-learn for PRDC).
+bench-deps: install
+	$(PY) -m pip install --quiet --no-deps d3rlpy==2.8.1
+	$(PY) -m pip install --quiet gym structlog colorama dataclasses-json scikit-learn
 
 clean:
 	rm -rf $(VENV) *.egg-info

@@ -1,0 +1,690 @@
+"""
+Training and inference speed of sb3_adt against reference implementations, in one process on the same batch shapes.
+
+Timed: the V-ADT actor step (``train_step``, fp32 and ``bf16=True``) against a CORL-style Decision Transformer written
+here and d3rlpy's ``DecisionTransformer``; the embedded IQL critic update and the full ``IQL`` baseline update against
+d3rlpy's ``IQL``; G-ADT's HIQL critic update; the segment sampler; flattening a 1M-step Minari dataset; and
+``predict`` latency with a full context for 1 and 16 envs. Prints a table (figure, value, unit, target, ratio,
+pass/fail) and writes it as JSON with the machine it ran on.
+
+    python benchmarks/bench_training.py [--quick] [--threads 1] [--steps 20] [--json PATH] [--skip-d3rlpy]
+
+Every figure is the median of per-step wall times after warm-up steps. Ratios are taken between figures of the same
+run (the machines are shared and noisy): a speed-up is the reference's time over sb3_adt's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import itertools
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from torch import nn
+
+DEFAULT_JSON = Path(__file__).parent / "results" / "training.json"
+NOT_INSTALLED = "d3rlpy not installed"
+
+# ---- the reference Decision Transformer (CORL's design, written for this benchmark) ----------------------------
+
+
+class ReferenceBlock(nn.Module):
+    """
+    Pre-LayerNorm block on ``nn.MultiheadAttention`` with a boolean causal ``attn_mask`` and a key padding mask.
+
+    :param d_model: embedding dimension
+    :param n_heads: attention heads
+    :param seq_len: the longest token sequence (3 tokens per timestep)
+    :param dropout: attention and residual dropout
+    """
+
+    def __init__(self, d_model: int, n_heads: int, seq_len: int, dropout: float) -> None:
+        super().__init__()
+        self.ln_attn, self.ln_mlp = nn.LayerNorm(d_model), nn.LayerNorm(d_model)
+        self.attn = nn.MultiheadAttention(d_model, n_heads, dropout=dropout, batch_first=True)
+        self.drop = nn.Dropout(dropout)
+        self.mlp = nn.Sequential(
+            nn.Linear(d_model, 4 * d_model), nn.GELU(), nn.Linear(4 * d_model, d_model), nn.Dropout(dropout)
+        )
+        # True marks a key a query may not attend to (a later token).
+        self.register_buffer("blocked", ~th.ones(seq_len, seq_len, dtype=th.bool).tril())
+
+    def forward(self, x: th.Tensor, padding: th.Tensor) -> th.Tensor:
+        n = x.shape[1]
+        h = self.ln_attn(x)
+        y, _ = self.attn(h, h, h, attn_mask=self.blocked[:n, :n], key_padding_mask=padding, need_weights=False)
+        x = x + self.drop(y)
+        return x + self.mlp(self.ln_mlp(x))
+
+
+class ReferenceDT(nn.Module):
+    """
+    A Decision Transformer as CORL builds it: separate return, state and action tokens per timestep, a learned
+    timestep embedding added to each, LayerNorm and dropout on the embeddings, pre-LN blocks, and the action read
+    from the state token through ``tanh``.
+
+    :param state_dim: dimension of s_t
+    :param action_dim: dimension of a_t
+    :param d_model: embedding dimension
+    :param n_layers: blocks
+    :param n_heads: attention heads
+    :param context_len: K, timesteps per segment
+    :param max_timestep: size of the timestep embedding
+    :param dropout: embedding, attention and residual dropout
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        d_model: int,
+        n_layers: int,
+        n_heads: int,
+        context_len: int,
+        max_timestep: int,
+        dropout: float = 0.1,
+    ) -> None:
+        super().__init__()
+        self.embed_return = nn.Linear(1, d_model)
+        self.embed_state = nn.Linear(state_dim, d_model)
+        self.embed_action = nn.Linear(action_dim, d_model)
+        self.embed_timestep = nn.Embedding(max_timestep, d_model)
+        self.ln_in, self.drop = nn.LayerNorm(d_model), nn.Dropout(dropout)
+        self.blocks = nn.ModuleList(
+            [ReferenceBlock(d_model, n_heads, 3 * context_len, dropout) for _ in range(n_layers)]
+        )
+        self.ln_out = nn.LayerNorm(d_model)
+        self.head = nn.Sequential(nn.Linear(d_model, action_dim), nn.Tanh())
+
+    def forward(
+        self, returns: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor, masks: th.Tensor
+    ) -> th.Tensor:
+        """
+        :param returns: (B, T, 1) return prompts
+        :param states: (B, T, state_dim)
+        :param actions: (B, T, action_dim)
+        :param timesteps: (B, T) long
+        :param masks: (B, T), 1 on real steps, 0 on right padding
+        :return: predicted actions, (B, T, action_dim)
+        """
+        b, t = states.shape[:2]
+        time_emb = self.embed_timestep(timesteps)
+        tokens = [self.embed_return(returns), self.embed_state(states), self.embed_action(actions)]
+        x = th.stack([tok + time_emb for tok in tokens], dim=2).reshape(b, 3 * t, -1)
+        x = self.drop(self.ln_in(x))
+        padding = (masks == 0).repeat_interleave(3, dim=1)
+        for block in self.blocks:
+            x = block(x, padding)
+        return self.head(self.ln_out(x)[:, 1::3])
+
+
+# ---- timing -----------------------------------------------------------------------------------------------------
+
+
+def time_interleaved(
+    fns: dict[str, Callable[[], Any]], steps: int, warmup: int, device: th.device, min_seconds: float = 0.0
+) -> dict[str, np.ndarray]:
+    """
+    Per-call wall times in seconds of each function, called in turn (one call of each per round) so that a candidate
+    and its references see the same load on a shared machine. ``warmup`` untimed rounds first; then ``steps``
+    rounds, or more until ``min_seconds`` have passed (a cheap update gets a median over many calls).
+    """
+    sync = th.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    sync()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    begin, rounds = time.perf_counter(), 0
+    while rounds < steps or (time.perf_counter() - begin < min_seconds and rounds < 1000 * steps):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            sync()
+            times[name].append(time.perf_counter() - start)
+        rounds += 1
+    return {name: np.asarray(t) for name, t in times.items()}
+
+
+def time_calls(
+    fn: Callable[[], Any], steps: int, warmup: int, device: th.device, min_seconds: float = 0.0
+) -> np.ndarray:
+    """Per-call wall times in seconds of one function (see :func:`time_interleaved`)."""
+    return time_interleaved({"fn": fn}, steps, warmup, device, min_seconds)["fn"]
+
+
+@dataclass
+class Figure:
+    """One row of the table; ``value`` None means not measured (``note`` says why)."""
+
+    name: str
+    value: float | None
+    unit: str
+    target: str = ""
+    ratio: float | None = None
+    ratio_unit: str = "x"
+    passed: bool | None = None
+    note: str = ""
+    p25: float | None = None
+    p75: float | None = None
+
+
+def measured(name: str, times: np.ndarray, unit: str = "ms", **kwargs: Any) -> Figure:
+    scale = {"ms": 1e3, "s": 1.0}[unit]
+    q25, q50, q75 = np.percentile(times * scale, [25, 50, 75])
+    return Figure(name, float(q50), unit, p25=float(q25), p75=float(q75), **kwargs)
+
+
+def speedup(row: Figure, slow: Figure, fast: Figure, target: float, label: str) -> None:
+    """Mark ``row`` with how many times faster ``fast`` is than ``slow``, pass/fail against ``target``."""
+    row.target = label
+    if slow.value is None or fast.value is None:
+        row.note = slow.note or fast.note
+        return
+    row.ratio = slow.value / fast.value
+    row.passed = row.ratio >= target
+
+
+def below(figure: Figure, limit: float) -> None:
+    figure.target = f"< {limit:g} {figure.unit}"
+    figure.ratio, figure.ratio_unit = figure.value / limit, "of target"
+    figure.passed = figure.value < limit
+
+
+# ---- data -------------------------------------------------------------------------------------------------------
+
+
+def episode_lengths(n_steps: int, min_len: int, max_len: int, rng: np.random.Generator) -> list[int]:
+    lengths, total = [], 0
+    while total < n_steps:
+        lengths.append(min(int(rng.integers(min_len, max_len + 1)), n_steps - total))
+        total += lengths[-1]
+    return lengths
+
+
+def write_random_dataset(
+    dataset_id: str,
+    n_steps: int,
+    observation_space: spaces.Space,
+    action_space: spaces.Box,
+    env_id: str | None,
+    seed: int,
+    min_len: int = 200,
+    max_len: int = 1000,
+) -> None:
+    """
+    A real Minari dataset (hdf5) of random arrays in the given spaces: episodes of ``min_len..max_len`` steps,
+    terminated when shorter than ``max_len`` and truncated otherwise, as in the MuJoCo datasets. Goal dict
+    observations take their achieved goal from the first observation dims and a fixed desired goal per episode.
+    """
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    rng = np.random.default_rng(seed)
+    goal = isinstance(observation_space, spaces.Dict)
+    obs_dim = observation_space["observation"].shape[0] if goal else observation_space.shape[0]
+    action_dim = action_space.shape[0]
+    lengths = episode_lengths(n_steps, min_len, max_len, rng)
+    # One draw for all episodes; each takes a T+1-row view of it (Minari's layout, pitfall 11).
+    all_obs = rng.standard_normal((n_steps + len(lengths), obs_dim))
+    all_actions = rng.uniform(-1.0, 1.0, (n_steps, action_dim)).astype(np.float32)
+    all_rewards = rng.standard_normal(n_steps)
+    buffers, row, step = [], 0, 0
+    for i, t in enumerate(lengths):
+        obs = all_obs[row : row + t + 1]
+        if goal:
+            goal_dim = observation_space["desired_goal"].shape[0]
+            desired = np.repeat(rng.standard_normal((1, goal_dim)), t + 1, axis=0)
+            obs = {"observation": obs, "achieved_goal": obs[:, :goal_dim].copy(), "desired_goal": desired}
+        ends = np.zeros(t, dtype=bool)
+        terminated, truncated = ends.copy(), ends.copy()
+        (terminated if t < max_len else truncated)[-1] = True
+        buffers.append(
+            EpisodeBuffer(
+                id=i,
+                observations=obs,
+                actions=all_actions[step : step + t],
+                rewards=all_rewards[step : step + t],
+                terminations=terminated,
+                truncations=truncated,
+                infos={},
+            )  # fmt: skip
+        )
+        row, step = row + t + 1, step + t
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Minari's reminders about descriptions and e-mails
+        minari.create_dataset_from_buffers(
+            dataset_id=dataset_id, buffer=buffers, env=env_id, observation_space=observation_space,
+            action_space=action_space, algorithm_name="random", author="sb3_adt benchmark",
+            author_email="bench@example.org", code_permalink="benchmarks/bench_training.py", data_format="hdf5",
+        )  # fmt: skip
+
+
+def box_spaces(state_dim: int, action_dim: int) -> tuple[spaces.Box, spaces.Box, str | None]:
+    """Hopper-v5's spaces (and its id) at its dims 11/3, plain boxes of the same kinds otherwise."""
+    observation = spaces.Box(-np.inf, np.inf, (state_dim,), np.float64)
+    action = spaces.Box(-1.0, 1.0, (action_dim,), np.float32)
+    return observation, action, "Hopper-v5" if (state_dim, action_dim) == (11, 3) else None
+
+
+def pointmaze_spaces() -> tuple[spaces.Dict, spaces.Box]:
+    """PointMaze_UMaze-v3's spaces: a 4-dim observation, 2-dim goals and actions."""
+    box = lambda n: spaces.Box(-np.inf, np.inf, (n,), np.float64)  # noqa: E731
+    observation = spaces.Dict({"achieved_goal": box(2), "desired_goal": box(2), "observation": box(4)})
+    return observation, spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+
+# ---- the benchmark ----------------------------------------------------------------------------------------------
+
+
+def machine_info(device: th.device) -> dict[str, Any]:
+    cpu, flags = platform.processor() or platform.machine(), set()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+            elif line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+    info = {
+        "cpu": cpu,
+        "cpu_count": os.cpu_count(),
+        "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "bf16_cpu_flags": sorted(flags & {"amx_bf16", "avx512_bf16"}),
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "torch": th.__version__,
+        "torch_threads": th.get_num_threads(),
+        "device": str(device),
+    }
+    if device.type == "cuda":
+        info["gpu"] = th.cuda.get_device_name(device)
+    return info
+
+
+def d3rlpy_or_none(skip: bool) -> Any:
+    if skip:
+        return None
+    try:
+        import logging
+
+        import structlog
+
+        # d3rlpy logs its import and every build at info level; the table is the output here.
+        structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+        import d3rlpy
+    except ImportError:
+        return None
+    return d3rlpy
+
+
+def predict_times(model: Any, n_envs: int, calls: int, rng: np.random.Generator) -> np.ndarray:
+    """
+    Wall times of ``calls`` calls of ``model.predict(obs, state, episode_start)`` on ``n_envs`` envs, each on a full
+    context window (more than K calls are made first).
+    """
+    observations = rng.standard_normal((calls + 1, n_envs, model.policy.state_dim)).astype(np.float32)
+    episode_start = np.zeros(n_envs, dtype=bool)
+    state = None
+    for _ in range(model.context_len + 5):
+        _, state = model.predict(observations[0], state, episode_start, deterministic=True)
+    times = np.empty(calls)
+    for i in range(calls):
+        start = time.perf_counter()
+        # predict returns numpy actions, so the device work is done when it returns.
+        _, state = model.predict(observations[i + 1], state, episode_start, deterministic=True)
+        times[i] = time.perf_counter() - start
+    return times
+
+
+class Bench:
+    """The run's settings and its timer: every figure is timed with the same steps, warm-up and device sync."""
+
+    def __init__(self, args: argparse.Namespace, device: th.device) -> None:
+        self.args, self.device = args, device
+
+    def timed(self, fns: dict[str, Callable[[], Any]], n: int | None = None, n_warmup: int | None = None) -> dict:
+        n = self.args.steps if n is None else n
+        n_warmup = self.args.warmup if n_warmup is None else n_warmup
+        return time_interleaved(fns, n, n_warmup, self.device, self.args.min_seconds)
+
+    @staticmethod
+    def log(message: str) -> None:
+        print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)
+
+
+def actor_steps(bench: Bench, data: Any) -> tuple[Any, dict[str, Callable[[], Any]]]:
+    """
+    A V-ADT at the given shapes, with its relabeled segment sampler, and the gradient steps of the actor group:
+    its ``train_step`` in fp32 and with ``bf16=True``, and the CORL-style reference DT on the same segments.
+    """
+    from sb3_adt import VADT
+
+    args = bench.args
+    vadt = VADT(
+        dataset=data, batch_size=args.batch_size, context_len=args.context_len, critic_steps=0,
+        critic_batch_size=args.critic_batch_size, critic_net_arch=args.critic_net_arch, seed=args.seed,
+        policy_kwargs=dict(d_model=args.d_model, n_layers=args.n_layers, n_heads=args.n_heads), device=bench.device,
+    )  # fmt: skip
+    vadt.learn(0)  # builds the relabeled segment sampler, as the first learn() does after the critic
+    segments = vadt._segment_sampler
+
+    def bf16_step() -> dict[str, float]:
+        vadt.bf16 = True
+        try:
+            return vadt.train_step()
+        finally:
+            vadt.bf16 = False
+
+    policy = vadt.policy
+    ref = ReferenceDT(
+        policy.state_dim, policy.action_dim, args.d_model, args.n_layers, args.n_heads, args.context_len,
+        vadt.max_timestep,
+    ).to(bench.device)  # fmt: skip
+    ref.train()
+    optimizer = th.optim.AdamW(ref.parameters(), lr=1e-4, weight_decay=1e-4)
+    schedule = th.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min((step + 1) / 10_000, 1.0))
+
+    def ref_step() -> float:
+        # It samples from the same sampler as train_step, so both figures include the same sampling.
+        batch = segments.sample(args.batch_size)
+        pred = ref(batch.prompts[..., :1], batch.states, batch.actions, batch.timesteps, batch.masks)
+        loss = (((pred - batch.actions) ** 2) * batch.masks[..., None]).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        th.nn.utils.clip_grad_norm_(ref.parameters(), 0.25)
+        optimizer.step()
+        schedule.step()
+        return loss.item()
+
+    return vadt, {"fp32": vadt.train_step, "bf16": bf16_step, "corl": ref_step}
+
+
+def d3rlpy_dataset(d3rlpy: Any, data: Any) -> Any:
+    """d3rlpy's MDPDataset of the same arrays (states, actions in [-1, 1], rewards, terminals, timeouts)."""
+    return d3rlpy.dataset.MDPDataset(
+        observations=data.states, actions=data.actions, rewards=data.rewards,
+        terminals=data.terminations.astype(np.float32), timeouts=data.truncations.astype(np.float32),
+    )  # fmt: skip
+
+
+def d3rlpy_device(device: th.device) -> str:
+    return f"{device.type}:{device.index or 0}"
+
+
+def d3rlpy_dt_step(bench: Bench, d3rlpy: Any, dataset: Any, max_timestep: int) -> Callable[[], Any]:
+    """One ``update`` of d3rlpy's DecisionTransformer at the same shapes, on pre-sampled batches."""
+    args = bench.args
+    algo = d3rlpy.algos.DecisionTransformerConfig(
+        batch_size=args.batch_size, context_size=args.context_len, learning_rate=1e-4, num_heads=args.n_heads,
+        num_layers=args.n_layers, max_timestep=max_timestep, activation_type="gelu",
+        # The embedding size of d3rlpy's DT is its encoder's output size.
+        encoder_factory=d3rlpy.models.VectorEncoderFactory([args.d_model], exclude_last_activation=True),
+        optim_factory=d3rlpy.optimizers.AdamWFactory(
+            weight_decay=1e-4, clip_grad_norm=0.25,
+            lr_scheduler_factory=d3rlpy.optimizers.WarmupSchedulerFactory(warmup_steps=10_000),
+        ),
+    ).create(device=d3rlpy_device(bench.device))  # fmt: skip
+    algo.build_with_dataset(dataset)
+    # d3rlpy's fit() samples with dataset.sample_trajectory_batch (a Python loop over the batch), then calls
+    # update(batch). This figure excludes that sampling (it is a row of its own), which favours d3rlpy: sb3_adt's
+    # train_step includes its sampler. update() itself includes d3rlpy's numpy-to-torch conversion of the batch.
+    batches = itertools.cycle([dataset.sample_trajectory_batch(args.batch_size, args.context_len) for _ in range(8)])
+    return lambda: algo.update(next(batches))
+
+
+def critic_steps(bench: Bench, vadt: Any, data: Any) -> dict[str, Callable[[], Any]]:
+    """V-ADT's IQL critic update (Q twin, expectile V, Polyak) and the ``IQL`` baseline's critic-plus-actor update."""
+    from sb3_adt import IQL
+
+    args = bench.args
+    transitions = vadt._make_transition_sampler()
+    iql = IQL(
+        dataset=data, batch_size=args.critic_batch_size, critic_steps=0, critic_batch_size=args.critic_batch_size,
+        critic_net_arch=args.critic_net_arch, policy_kwargs=dict(net_arch=args.critic_net_arch), seed=args.seed,
+        device=bench.device,
+    )  # fmt: skip
+    iql_transitions = iql._make_transition_sampler()
+    iql.learn(0)
+
+    def iql_step() -> None:
+        # IQL trains its critic first and its actor after; one critic plus one actor step is d3rlpy's one update.
+        iql._critic_update(iql_transitions)
+        iql.train_step()
+
+    return {"critic": lambda: vadt._critic_update(transitions), "iql": iql_step}
+
+
+def d3rlpy_iql_step(bench: Bench, d3rlpy: Any, dataset: Any) -> Callable[[], Any]:
+    """One ``update`` of d3rlpy's IQL (Q twin, V, and its Gaussian AWR actor), on pre-sampled batches."""
+    args = bench.args
+    encoder = d3rlpy.models.VectorEncoderFactory(args.critic_net_arch)
+    algo = d3rlpy.algos.IQLConfig(
+        batch_size=args.critic_batch_size, actor_encoder_factory=encoder, critic_encoder_factory=encoder,
+        value_encoder_factory=encoder,
+    ).create(device=d3rlpy_device(bench.device))  # fmt: skip
+    algo.build_with_dataset(dataset)
+    # As for the DT: the update on pre-sampled batches; d3rlpy's transition sampling is a row of its own.
+    batches = itertools.cycle([dataset.sample_transition_batch(args.critic_batch_size) for _ in range(8)])
+    return lambda: algo.update(next(batches))
+
+
+def bench_hiql(bench: Bench, goal_data: Any) -> tuple[Figure, list[int]]:
+    """G-ADT's HIQL critic update (value and high-level policy) at HIQL's default sizes."""
+    from sb3_adt import GADT
+
+    args = bench.args
+    gadt = GADT(
+        dataset=goal_data, critic_steps=0, critic_batch_size=args.hiql_batch_size, critic_net_arch=args.hiql_net_arch,
+        policy_kwargs=dict(d_model=args.d_model, n_layers=args.n_layers, n_heads=args.n_heads), seed=args.seed,
+        device=bench.device,
+    )  # fmt: skip
+    goals = gadt._make_transition_sampler()
+    times = bench.timed({"hiql": lambda: gadt._critic_update(goals)})["hiql"]
+    hiql = measured("sb3_adt HIQL critic update (G-ADT pretraining)", times)
+    hiql.note = f"{1e3 / hiql.value:.1f} steps/s"
+    hidden = [m.out_features for m in gadt.policy.critic.v_nets[0] if isinstance(m, nn.Linear)][:-1]
+    return hiql, hidden
+
+
+def run(args: argparse.Namespace) -> tuple[list[Figure], dict[str, Any]]:
+    from sb3_adt.common.datasets import OfflineData
+
+    auto = th.device("cuda" if th.cuda.is_available() else "cpu")
+    bench = Bench(args, auto if args.device == "auto" else th.device(args.device))
+    load_before = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    d3rlpy = d3rlpy_or_none(args.skip_d3rlpy)
+    missing = "d3rlpy skipped (--skip-d3rlpy)" if args.skip_d3rlpy else NOT_INSTALLED
+    absent = lambda name: Figure(name, None, "ms", note=missing)  # noqa: E731
+
+    obs_space, act_space, env_id = box_spaces(args.state_dim, args.action_dim)
+    bench.log(f"writing the {args.dataset_steps:,}-step and {args.flatten_steps:,}-step datasets")
+    write_random_dataset("bench/train-v0", args.dataset_steps, obs_space, act_space, env_id, args.seed)
+    write_random_dataset("bench/flatten-v0", args.flatten_steps, obs_space, act_space, env_id, args.seed + 1)
+    write_random_dataset("bench/goals-v0", args.dataset_steps, *pointmaze_spaces(), None, args.seed + 2)
+    # Flattening is done once per training run, so each repeat is a whole from_minari of the dataset id.
+    bench.log(f"flattening the {args.flatten_steps:,}-step dataset")
+    flatten = measured(
+        f"flatten {args.flatten_steps:,}-step Minari dataset (OfflineData.from_minari)",
+        time_calls(lambda: OfflineData.from_minari("bench/flatten-v0"), args.flatten_repeats, 0, bench.device),
+        unit="s",
+    )
+    below(flatten, 5.0)
+    data = OfflineData.from_minari("bench/train-v0")
+    dataset = d3rlpy_dataset(d3rlpy, data) if d3rlpy is not None else None
+
+    bench.log("actor group: V-ADT train_step fp32 and bf16, CORL-style DT" + (", d3rlpy DT" if d3rlpy else ""))
+    vadt, steps = actor_steps(bench, data)
+    if d3rlpy is not None:
+        steps["d3rlpy"] = d3rlpy_dt_step(bench, d3rlpy, dataset, vadt.max_timestep)
+    times = bench.timed(steps)
+    actor = measured("sb3_adt V-ADT actor step, fp32 (train_step)", times["fp32"])
+    actor.note = f"{1e3 / actor.value:.2f} steps/s"
+    bf16 = measured("sb3_adt V-ADT actor step, bf16=True", times["bf16"])
+    bf16.ratio, bf16.ratio_unit, bf16.note = actor.value / bf16.value, "x fp32", f"{1e3 / bf16.value:.2f} steps/s"
+    corl = measured("reference CORL-style DT step (nn.MultiheadAttention, 3 tokens)", times["corl"])
+    d3_dt = absent("d3rlpy DecisionTransformer update")
+    d3_traj = absent("d3rlpy trajectory sampling, per batch")
+    if d3rlpy is not None:
+        d3_dt = measured(d3_dt.name, times["d3rlpy"])
+        sample = lambda: dataset.sample_trajectory_batch(args.batch_size, args.context_len)  # noqa: E731
+        d3_traj = measured(d3_traj.name, bench.timed({"sample": sample}, n_warmup=1)["sample"])
+    speedup(corl, corl, actor, 3.0, "sb3_adt actor >= 3x faster")
+    speedup(d3_dt, d3_dt, actor, 3.0, "sb3_adt actor >= 3x faster")
+    segments = vadt._segment_sampler
+    sample = lambda: segments.sample(args.batch_size)  # noqa: E731
+    sampler = measured("segment sampler, per batch", bench.timed({"sample": sample}, 5 * args.steps)["sample"])
+    sampler.target = "< 2% of an actor step"
+    sampler.ratio, sampler.ratio_unit = 100 * sampler.value / actor.value, "% of actor step"
+    sampler.passed = sampler.ratio < 2.0
+    figures = [actor, bf16, corl, d3_dt, d3_traj, sampler]
+
+    bench.log("critic group: IQL critic, IQL baseline" + (", d3rlpy IQL" if d3rlpy else ""))
+    steps = critic_steps(bench, vadt, data)
+    if d3rlpy is not None:
+        steps["d3rlpy"] = d3rlpy_iql_step(bench, d3rlpy, dataset)
+    times = bench.timed(steps)
+    critic = measured("sb3_adt IQL critic update (V-ADT pretraining)", times["critic"])
+    full = measured("sb3_adt IQL baseline update (critic + actor)", times["iql"])
+    d3_iql = absent("d3rlpy IQL update (critic + actor)")
+    d3_trans = absent("d3rlpy transition sampling, per batch")
+    if d3rlpy is not None:
+        d3_iql = measured(d3_iql.name, times["d3rlpy"])
+        sample = lambda: dataset.sample_transition_batch(args.critic_batch_size)  # noqa: E731
+        d3_trans = measured(d3_trans.name, bench.timed({"sample": sample}, n_warmup=1)["sample"])
+    speedup(critic, d3_iql, critic, 2.0, ">= 2x faster than d3rlpy IQL")
+    speedup(full, d3_iql, full, 2.0, ">= 2x faster than d3rlpy IQL")
+    figures += [critic, full, d3_iql, d3_trans]
+
+    bench.log("HIQL critic")
+    hiql, hiql_hidden = bench_hiql(bench, OfflineData.from_minari("bench/goals-v0"))
+    figures.append(hiql)
+
+    bench.log("predict")
+    for n_envs, limit in ((1, 1.0), (16, 3.0)):
+        times = predict_times(vadt, n_envs, args.predict_calls, np.random.default_rng(args.seed + n_envs))
+        figures.append(measured(f"predict, {n_envs} env{'s' if n_envs > 1 else ''}, full context", times))
+        below(figures[-1], limit)
+    figures.append(flatten)
+
+    names = (
+        "state_dim", "action_dim", "d_model", "n_layers", "n_heads", "context_len", "batch_size", "critic_batch_size",
+        "critic_net_arch", "hiql_batch_size", "dataset_steps", "flatten_steps", "flatten_repeats", "steps", "warmup",
+        "min_seconds", "predict_calls", "quick", "seed",
+    )  # fmt: skip
+    config = {name: getattr(args, name) for name in names}
+    config["hiql_net_arch"] = hiql_hidden
+    config["d3rlpy"] = d3rlpy.__version__ if d3rlpy is not None else missing
+    config["command"] = " ".join(["python", Path(sys.argv[0]).as_posix(), *sys.argv[1:]])
+    machine = machine_info(bench.device)
+    machine["load_average_before"], machine["load_average_after"] = load_before, machine.pop("load_average")
+    return figures, {"machine": machine, "config": config}
+
+
+def format_table(figures: list[Figure]) -> str:
+    rows = [("figure", "value", "unit", "target", "ratio", "pass/fail")]
+    for f in figures:
+        value = "-" if f.value is None else f"{f.value:.3g}" if f.value < 10 else f"{f.value:.0f}"
+        ratio = "-" if f.ratio is None else f"{f.ratio:.2f} {f.ratio_unit}"
+        verdict = {True: "pass", False: "FAIL", None: f.note or "-"}[f.passed]
+        if f.passed is not None and f.note:
+            verdict += f" ({f.note})"
+        elif f.passed is None and f.value is not None and f.note:
+            verdict = f.note
+        rows.append((f.name, value, f.unit, f.target or "-", ratio, verdict))
+    widths = [max(len(r[i]) for r in rows) for i in range(5)]
+    lines = ["  ".join(cell.ljust(w) for cell, w in zip(r[:5], widths, strict=True)) + "  " + r[5] for r in rows]
+    lines.insert(1, "-" * len(lines[0]))
+    return "\n".join(lines)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[1], formatter_class=argparse.RawTextHelpFormatter
+    )
+    add = parser.add_argument
+    add("--steps", type=int, default=20, help="timed steps per figure (default 20)")
+    add("--warmup", type=int, default=3, help="untimed steps before each figure (default 3)")
+    add("--threads", type=int, default=None, help="torch threads (default: torch's default)")
+    add("--device", default="cpu", help="torch device: cpu, cuda, auto (default cpu)")
+    add("--quick", action="store_true", help="a fast smoke run: few steps, small datasets")
+    add("--json", type=Path, default=DEFAULT_JSON, help=f"where to write the figures (default {DEFAULT_JSON})")
+    add("--skip-d3rlpy", action="store_true", help="leave out the d3rlpy rows even when it is installed")
+    add("--state-dim", type=int, default=11, help="state dimension (default 11, Hopper's)")
+    add("--action-dim", type=int, default=3, help="action dimension (default 3, Hopper's)")
+    add("--d-model", type=int, default=128, help="transformer width (paper: 128)")
+    add("--n-layers", type=int, default=3, help="transformer blocks (paper: 3)")
+    add("--n-heads", type=int, default=1, help="attention heads (paper: 1)")
+    add("--context-len", type=int, default=20, help="K, timesteps per segment (paper: 20)")
+    add("--batch-size", type=int, default=256, help="actor batch, segments (paper: 256)")
+    add("--critic-batch-size", type=int, default=256, help="IQL batch, transitions (paper: 256)")
+    add("--critic-net-arch", type=int, nargs="+", default=[256, 256], help="IQL hidden layers (default 256 256)")
+    add("--hiql-batch-size", type=int, default=256, help="HIQL critic batch (G-ADT's default 256)")
+    add("--hiql-net-arch", type=int, nargs="+", default=None, help="HIQL hidden layers (default HIQL's 512 512 512)")
+    add("--dataset-steps", type=int, default=100_000, help="steps of the dataset the updates sample from")
+    add("--flatten-steps", type=int, default=1_000_000, help="steps of the dataset whose flattening is timed")
+    add("--flatten-repeats", type=int, default=3, help="timed flattenings (default 3)")
+    add("--predict-calls", type=int, default=200, help="timed predict calls per env count (default 200)")
+    add("--min-seconds", type=float, default=2.0, help="time each figure for at least this long (default 2)")
+    add("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.steps, args.warmup, args.predict_calls, args.flatten_repeats, args.min_seconds = 3, 1, 30, 1, 0.0
+        args.dataset_steps, args.flatten_steps = min(args.dataset_steps, 20_000), min(args.flatten_steps, 50_000)
+    return args
+
+
+def main(argv: list[str] | None = None) -> list[Figure]:
+    args = parse_args(argv)
+    if args.threads is not None:
+        th.set_num_threads(args.threads)
+    print(
+        f"torch {th.__version__}, {th.get_num_threads()} threads"
+        + (" (torch's default)" if args.threads is None else "")
+    )
+    root = tempfile.mkdtemp(prefix="sb3_adt-bench-")
+    old_root = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = root
+    try:
+        figures, meta = run(args)
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+        if old_root is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old_root
+    m, c = meta["machine"], meta["config"]
+    print()
+    print(
+        f"{m['cpu']}, {m['cpus_usable']} usable CPUs, torch {m['torch']}, {m['torch_threads']} threads, {m['device']}; "
+        f"actor d {c['d_model']}, {c['n_layers']} layers, {c['n_heads']} head(s), context {c['context_len']}, "
+        f"batch {c['batch_size']}; state/action {c['state_dim']}/{c['action_dim']}; medians of {c['steps']} steps"
+    )
+    print(format_table(figures))
+    failed = [f.name for f in figures if f.passed is False]
+    print(
+        f"\n{sum(f.passed is True for f in figures)} targets met, {len(failed)} missed"
+        + (f": {', '.join(failed)}" if failed else "")
+    )
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps({**meta, "figures": [asdict(f) for f in figures]}, indent=2) + "\n")
+    print(f"wrote {args.json}")
+    return figures
+
+
+if __name__ == "__main__":
+    main()

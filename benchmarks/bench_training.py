@@ -37,6 +37,10 @@ from gymnasium import spaces
 from torch import nn
 
 DEFAULT_JSON = Path(__file__).parent / "results" / "training.json"
+# Time the sb3_adt of the checkout this script is in, even where another one is installed in the environment.
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
 NOT_INSTALLED = "d3rlpy not installed"
 
 # ---- the reference Decision Transformer (CORL's design, written for this benchmark) ----------------------------
@@ -620,9 +624,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     add("--steps", type=int, default=20, help="timed steps per figure (default 20)")
     add("--warmup", type=int, default=3, help="untimed steps before each figure (default 3)")
     add("--threads", type=int, default=None, help="torch threads (default: torch's default)")
-    add("--device", default="cpu", help="torch device: cpu, cuda, auto (default cpu)")
+    add("--device", default="auto", help="torch device: auto (CUDA when available, as SB3), cpu, cuda")
     add("--quick", action="store_true", help="a fast smoke run: few steps, small datasets")
-    add("--json", type=Path, default=DEFAULT_JSON, help=f"where to write the figures (default {DEFAULT_JSON})")
+    add(
+        "--json",
+        type=Path,
+        default=DEFAULT_JSON,
+        help="where to write the figures (default benchmarks/results/training.json)",
+    )
     add("--skip-d3rlpy", action="store_true", help="leave out the d3rlpy rows even when it is installed")
     add("--state-dim", type=int, default=11, help="state dimension (default 11, Hopper's)")
     add("--action-dim", type=int, default=3, help="action dimension (default 3, Hopper's)")

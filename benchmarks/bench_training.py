@@ -234,6 +234,15 @@ def write_random_dataset(
     A real Minari dataset (hdf5) of random arrays in the given spaces: episodes of ``min_len..max_len`` steps,
     terminated when shorter than ``max_len`` and truncated otherwise, as in the MuJoCo datasets. Goal dict
     observations take their achieved goal from the first observation dims and a fixed desired goal per episode.
+
+    :param dataset_id: Minari id, written under the current ``MINARI_DATASETS_PATH``
+    :param n_steps: total steps
+    :param observation_space: Box, or a goal Dict (``observation``, ``achieved_goal``, ``desired_goal``)
+    :param action_space: bounded Box
+    :param env_id: Gymnasium id recorded as the dataset's env (its spaces must be these), or None
+    :param seed: seed of the arrays
+    :param min_len: shortest episode
+    :param max_len: longest episode (the time limit)
     """
     import minari
     from minari.data_collector import EpisodeBuffer
@@ -681,13 +690,13 @@ def main(argv: list[str] | None = None) -> list[Figure]:
     print(
         f"{m['cpu']}, {m['cpus_usable']} usable CPUs, torch {m['torch']}, {m['torch_threads']} threads, {m['device']}; "
         f"actor d {c['d_model']}, {c['n_layers']} layers, {c['n_heads']} head(s), context {c['context_len']}, "
-        f"batch {c['batch_size']}; state/action {c['state_dim']}/{c['action_dim']}; medians of {c['steps']} steps"
+        f"batch {c['batch_size']}; state/action {c['state_dim']}/{c['action_dim']}; medians of >= {c['steps']} steps"
     )
     print(format_table(figures))
-    failed = [f.name for f in figures if f.passed is False]
+    failed = [f"{f.name} [{f.target}]" for f in figures if f.passed is False]
     print(
         f"\n{sum(f.passed is True for f in figures)} targets met, {len(failed)} missed"
-        + (f": {', '.join(failed)}" if failed else "")
+        + "".join(f"\n  missed: {name}" for name in failed)
     )
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({**meta, "figures": [asdict(f) for f in figures]}, indent=2) + "\n")

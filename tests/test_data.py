@@ -51,7 +51,7 @@ def test_missing_id_explains_how_to_get_it(minari_root):
         OfflineData.from_minari("D4RL/pointmaze/large-v2")
 
 
-def test_nan_in_data_names_the_episode(minari_root):
+def test_nan_in_rewards_names_the_episode(minari_root):
     buffers = random_rollouts("Pendulum-v1", 3, 10)
     buffers[1].rewards[4] = float("nan")
     make_dataset("test/pendulum-nan-v0", "Pendulum-v1", buffers)
@@ -115,3 +115,86 @@ def test_transition_sampler(pendulum_dataset):
     batch = sampler.sample(64)
     assert batch.states.shape == (64, 3) and batch.actions.shape == (64, 1) and batch.rewards.shape == (64,)
     assert batch.next_states.shape == (64, 3) and batch.terminals.shape == (64,)
+
+
+def test_dataset_without_episodes_is_refused(pendulum_dataset):
+    empty = pendulum_dataset.filter_episodes(lambda episode: False)
+    assert empty.total_episodes == 0
+    with pytest.raises(ValueError, match="no non-empty episodes.*filter_episodes"):
+        OfflineData.from_minari(empty)
+
+
+def test_filtered_dataset_flattens_only_its_episodes(pendulum_dataset):
+    kept = pendulum_dataset.filter_episodes(lambda episode: episode.id % 3 == 0)
+    data = OfflineData.from_minari(kept)
+    np.testing.assert_array_equal(data.episode_ids, np.arange(0, 30, 3))
+    for i, episode in enumerate(kept.iterate_episodes()):
+        rows = slice(data.episode_starts[i], data.episode_starts[i] + data.episode_lengths[i])
+        np.testing.assert_allclose(data.next_states[rows], episode.observations[1:], rtol=1e-6)
+        np.testing.assert_allclose(data.rewards[rows], episode.rewards, rtol=1e-6)
+
+
+@pytest.mark.parametrize("dataset_name", ["pendulum", "maze"])
+def test_bulk_reader_matches_minari_storage(dataset_name, pendulum_dataset, maze_dataset):
+    """The hdf5 reader of from_minari returns what Minari's own storage returns, field by field."""
+    from sb3_adt.common.datasets import GOAL_KEYS, _read_episodes
+
+    ds = pendulum_dataset if dataset_name == "pendulum" else maze_dataset
+    keys = GOAL_KEYS if dataset_name == "maze" else ()
+    ours = list(_read_episodes(ds, keys))
+    theirs = list(ds.storage.get_episodes(ds.episode_indices))
+    assert len(ours) == len(theirs) == ds.total_episodes
+    for mine, minari_episode in zip(ours, theirs, strict=True):
+        assert mine["id"] == minari_episode["id"]
+        for name in ("actions", "rewards", "terminations", "truncations"):
+            assert mine[name].dtype == minari_episode[name].dtype
+            np.testing.assert_array_equal(mine[name], minari_episode[name])
+        if keys:
+            for k in keys:
+                np.testing.assert_array_equal(mine["observations"][k], minari_episode["observations"][k])
+        else:
+            np.testing.assert_array_equal(mine["observations"], minari_episode["observations"])
+
+
+def test_one_step_episodes_are_data_but_cannot_train_a_transformer(minari_root):
+    from sb3_adt import IQL
+
+    make_dataset("test/pendulum-one-step-v0", "Pendulum-v1", random_rollouts("Pendulum-v1", 5, 1))
+    data = OfflineData.from_minari("test/pendulum-one-step-v0")
+    assert data.n_steps == data.n_episodes == 5 and np.all(data.timesteps == 0)
+    with pytest.raises(ValueError, match=r"only episodes of 1 step.*context_len=10.*Record whole episodes"):
+        VADT(dataset=data, context_len=10)
+    # A Markov policy learns from transitions alone.
+    assert IQL(dataset=data, critic_steps=1).context_len == 1
+
+
+@pytest.mark.parametrize(("field", "episode"), [("observations", 2), ("actions", 0), ("rewards", 1)])
+def test_non_finite_values_name_the_episode_and_field(minari_root, field, episode):
+    buffers = random_rollouts("Pendulum-v1", 3, 10)
+    getattr(buffers[episode], field)[4] = np.inf if field == "actions" else float("nan")
+    dataset_id = f"test/pendulum-bad-{field}-v0"
+    make_dataset(dataset_id, "Pendulum-v1", buffers)
+    with pytest.raises(ValueError, match=rf"episode {episode}: {field} contain NaN or inf\. Remove or repair"):
+        OfflineData.from_minari(dataset_id)
+
+
+def test_non_finite_goal_names_the_part(minari_root):
+    buffers = random_rollouts("PointMaze_UMaze-v3", 2, 6)
+    buffers[1].observations["desired_goal"][3, 1] = float("nan")
+    make_dataset("test/umaze-bad-goal-v0", "PointMaze_UMaze-v3", buffers)
+    with pytest.raises(ValueError, match=r"episode 1: observations\['desired_goal'\] contain NaN"):
+        OfflineData.from_minari("test/umaze-bad-goal-v0")
+
+
+def test_actions_outside_the_bounds_are_clipped_with_a_warning(minari_root):
+    buffers = random_rollouts("Pendulum-v1", 3, 10)
+    buffers[0].actions[2] = 3.0
+    buffers[2].actions[7] = -2.5
+    make_dataset("test/pendulum-out-of-bounds-v0", "Pendulum-v1", buffers)
+    with pytest.warns(UserWarning, match=r"2 of 30 action rows lie outside .*low \[-2\.0\], high \[2\.0\].*clipped"):
+        data = OfflineData.from_minari("test/pendulum-out-of-bounds-v0")
+    assert data.actions[2, 0] == 2.0 and data.actions[27, 0] == -2.0
+    inside = np.ones(30, dtype=bool)
+    inside[[2, 27]] = False
+    expected = np.concatenate([b.actions for b in buffers]).astype(np.float32)
+    np.testing.assert_array_equal(data.actions[inside], expected[inside])

@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 import os
+import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import minari
 import numpy as np
 from gymnasium import spaces
+from minari.dataset.minari_storage import is_image_space
+
+try:
+    from minari.dataset._storages.hdf5_storage import HDF5Storage
+except ImportError:  # Minari without its hdf5 extra (h5py)
+    HDF5Storage = None
 
 GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
 
@@ -116,6 +125,15 @@ class OfflineData:
         """
         Flatten every episode of a Minari dataset once.
 
+        Episodes are read in bulk from the dataset's Minari storage (hdf5 files directly, one read per field and
+        episode; other storages through ``storage.get_episodes``), concatenated, then checked as whole arrays:
+
+        - a dataset without episodes (or with only empty ones) is an error;
+        - NaN or inf in observations, actions or rewards is an error naming the first such episode and the field;
+        - actions outside the bounds of a Box action space are clipped to them, with a warning that gives the
+          number of rows and the bounds (the transformer's tanh cannot produce them, and the critic would
+          value actions the policy can never take).
+
         :param dataset: a Minari dataset id or a ``MinariDataset``
         :param download: download the id when it is not present locally
         """
@@ -128,42 +146,46 @@ class OfflineData:
                 f"and goal dicts with keys {GOAL_KEYS}."
             )
         keys = GOAL_KEYS if goal else ()
-        obs_chunks, next_chunks = [], []
-        part_chunks = {k: [] for k in keys}
-        next_part_chunks = {k: [] for k in keys}
-        act, rew, term, trunc, ids, lengths = [], [], [], [], [], []
-        for ep in ds.iterate_episodes():
-            n = len(ep.actions)
-            if n == 0:
-                continue
-            # Minari stores T+1 observations against T actions: row t pairs obs[t] with obs[t+1].
-            if goal:
-                for k in keys:
-                    part = np.asarray(ep.observations[k], dtype=np.float32).reshape(n + 1, -1)
-                    part_chunks[k].append(part[:-1])
-                    next_part_chunks[k].append(part[1:])
-                flat = observation_to_state({k: ep.observations[k] for k in keys}, 1)
-            else:
-                flat = np.asarray(ep.observations, dtype=np.float32).reshape(n + 1, -1)
-            obs_chunks.append(flat[:-1])
-            next_chunks.append(flat[1:])
-            act.append(np.asarray(ep.actions, dtype=np.float32).reshape(n, -1))
-            rew.append(np.asarray(ep.rewards, dtype=np.float32).reshape(n))
-            term.append(np.asarray(ep.terminations, dtype=bool).reshape(n))
-            trunc.append(np.asarray(ep.truncations, dtype=bool).reshape(n))
-            ids.append(ep.id)
-            lengths.append(n)
-            for name, arr in (("observations", flat), ("actions", act[-1]), ("rewards", rew[-1])):
-                if not np.all(np.isfinite(arr)):
-                    raise ValueError(
-                        f"Dataset '{ds.id}', episode {ep.id}: {name} contain NaN or inf. "
-                        "Remove or repair that episode (e.g. with minari's filter_episodes) before training."
-                    )
-        if not lengths:
-            raise ValueError(f"Dataset '{ds.id}' has no non-empty episodes.")
-        lengths = np.asarray(lengths, dtype=np.int64)
+        episodes = [ep for ep in _read_episodes(ds, keys) if len(ep["actions"]) > 0]
+        if not episodes:
+            raise ValueError(
+                f"Dataset '{ds.id}' has no non-empty episodes ({ds.total_episodes} episodes selected). "
+                "Check the dataset id, or the condition of filter_episodes, and rebuild or download the dataset."
+            )
+        lengths = np.array([len(ep["actions"]) for ep in episodes], dtype=np.int64)
+        ids = np.array([ep["id"] for ep in episodes], dtype=np.int64)
+        n_steps = int(lengths.sum())
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
-        timesteps = (np.arange(lengths.sum()) - np.repeat(starts, lengths)).astype(np.int64)
+        # Minari stores T+1 observations against T actions: row t pairs obs[t] with obs[t+1]. In the concatenated
+        # observations, the step rows of episode e are shifted by e (one final observation per earlier episode).
+        obs_rows = np.arange(n_steps) + np.repeat(np.arange(len(lengths)), lengths)
+        obs_episode = np.repeat(np.arange(len(lengths)), lengths + 1)
+        step_episode = np.repeat(np.arange(len(lengths)), lengths)
+
+        def column(name: str, dtype: type) -> np.ndarray:
+            return np.concatenate(
+                [np.asarray(ep[name]).reshape(n, -1) for ep, n in zip(episodes, lengths, strict=True)]
+            ).astype(dtype, copy=False)
+
+        if goal:
+            raw = {k: _concat_rows([ep["observations"][k] for ep in episodes]) for k in keys}
+            for k in keys:
+                _check_finite(ds.id, f"observations['{k}']", raw[k], obs_episode, ids)
+            parts = {k: v[obs_rows] for k, v in raw.items()}
+            next_parts = {k: v[obs_rows + 1] for k, v in raw.items()}
+            states = np.concatenate([parts["observation"], parts["desired_goal"]], axis=1)
+            next_states = np.concatenate([next_parts["observation"], next_parts["desired_goal"]], axis=1)
+        else:
+            raw = _concat_rows([ep["observations"] for ep in episodes])
+            _check_finite(ds.id, "observations", raw, obs_episode, ids)
+            states, next_states = raw[obs_rows], raw[obs_rows + 1]
+            parts, next_parts = {}, {}
+        actions = column("actions", np.float32)
+        rewards = column("rewards", np.float32).reshape(n_steps)
+        _check_finite(ds.id, "actions", actions, step_episode, ids)
+        _check_finite(ds.id, "rewards", rewards, step_episode, ids)
+        if isinstance(act_space, spaces.Box) and actions.shape[1] == int(np.prod(act_space.shape)):
+            _clip_actions(ds.id, actions, act_space)
         try:
             env_spec = ds.spec.env_spec
         except AttributeError:
@@ -171,18 +193,106 @@ class OfflineData:
         return cls(
             observation_space=obs_space,
             action_space=act_space,
-            states=np.concatenate(obs_chunks),
-            next_states=np.concatenate(next_chunks),
-            actions=np.concatenate(act),
-            rewards=np.concatenate(rew),
-            terminations=np.concatenate(term),
-            truncations=np.concatenate(trunc),
-            timesteps=timesteps,
-            episode_ids=np.asarray(ids, dtype=np.int64),
+            states=states,
+            next_states=next_states,
+            actions=actions,
+            rewards=rewards,
+            terminations=column("terminations", bool).reshape(n_steps),
+            truncations=column("truncations", bool).reshape(n_steps),
+            timesteps=(np.arange(n_steps) - np.repeat(starts, lengths)).astype(np.int64),
+            episode_ids=ids,
             episode_starts=starts,
             episode_lengths=lengths,
-            parts={k: np.concatenate(v) for k, v in part_chunks.items()},
-            next_parts={k: np.concatenate(v) for k, v in next_part_chunks.items()},
+            parts=parts,
+            next_parts=next_parts,
             dataset_id=ds.id,
             env_spec=env_spec,
         )
+
+
+def _concat_rows(arrays: list[np.ndarray]) -> np.ndarray:
+    """Per-episode arrays of any per-step shape as one float32 (rows, features) array."""
+    return np.concatenate([np.asarray(a).reshape(len(a), -1) for a in arrays]).astype(np.float32, copy=False)
+
+
+def _check_finite(dataset_id: str, name: str, values: np.ndarray, row_episode: np.ndarray, ids: np.ndarray) -> None:
+    """Raise on NaN or inf in ``values``, naming the first episode (Minari id) that holds one and the field."""
+    bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+    if bad.any():
+        episodes = ids[np.unique(row_episode[bad])]
+        more = f" (and {len(episodes) - 1} more episodes)" if len(episodes) > 1 else ""
+        raise ValueError(
+            f"Dataset '{dataset_id}', episode {episodes[0]}: {name} contain NaN or inf{more}. "
+            "Remove or repair those episodes (e.g. with minari's filter_episodes) before training."
+        )
+
+
+def _clip_actions(dataset_id: str, actions: np.ndarray, action_space: spaces.Box) -> None:
+    """Clip, in place and with a warning, the actions that lie outside the bounds of ``action_space``."""
+    low = np.broadcast_to(action_space.low, action_space.shape).reshape(-1).astype(np.float32)
+    high = np.broadcast_to(action_space.high, action_space.shape).reshape(-1).astype(np.float32)
+    outside = ((actions < low) | (actions > high)).any(axis=1)
+    n_outside = int(outside.sum())
+    if n_outside:
+        warnings.warn(
+            f"Dataset '{dataset_id}': {n_outside} of {len(actions)} action rows lie outside the action space "
+            f"bounds (low {low.tolist()}, high {high.tolist()}); they are clipped to the bounds. Clip the actions "
+            "when recording the dataset to silence this warning.",
+            stacklevel=3,
+        )
+        np.clip(actions, low, high, out=actions)
+
+
+def _read_episodes(ds: minari.MinariDataset, obs_keys: tuple[str, ...]) -> Iterator[dict[str, Any]]:
+    """
+    The selected episodes of ``ds`` as dicts of arrays in Minari's layout (``id``, ``observations``, ``actions``,
+    ``rewards``, ``terminations``, ``truncations``), without their infos.
+
+    Minari's hdf5 storage spends about 0.7 ms per episode in h5py's high-level API and in decoding infos (pitfall
+    14); the same datasets read with h5py's low-level calls take about 0.2 ms. Anything else (arrow storage,
+    JPEG-encoded images) goes through the storage's own ``get_episodes``.
+
+    :param ds: the Minari dataset (its ``episode_indices`` select the episodes)
+    :param obs_keys: for dict observations, the keys to read
+    """
+    storage = ds.storage
+    file_path = getattr(storage, "_file_path", None)
+    obs_spaces = [ds.observation_space[k] for k in obs_keys] if obs_keys else [ds.observation_space]
+    jpeg = storage.jpeg_encoding and any(is_image_space(s) for s in (*obs_spaces, ds.action_space))
+    if HDF5Storage is not None and isinstance(storage, HDF5Storage) and file_path is not None and not jpeg:
+        return _read_hdf5_episodes(file_path, ds.episode_indices, obs_keys)
+    return iter(storage.get_episodes(ds.episode_indices))
+
+
+def _read_hdf5_episodes(file_path: str, indices: np.ndarray, obs_keys: tuple[str, ...]) -> Iterator[dict[str, Any]]:
+    import h5py
+
+    # Each field keeps the dtype of its first episode: HDF5 converts any other on reading, and asking every
+    # dataset for its type costs as much as reading it.
+    dtypes: dict[bytes, np.dtype] = {}
+
+    def read(group: Any, name: bytes) -> np.ndarray:
+        dataset = h5py.h5d.open(group, name)
+        dtype = dtypes.get(name)
+        if dtype is None:
+            dtype = dtypes[name] = dataset.dtype
+        out = np.empty(dataset.shape, dtype)
+        if out.size:
+            dataset.read(h5py.h5s.ALL, h5py.h5s.ALL, out)
+        return out
+
+    fields = (b"actions", b"rewards", b"terminations", b"truncations")
+    obs_names = {k: f"observations/{k}".encode() for k in obs_keys}
+    with h5py.File(file_path, "r") as file:
+        for index in indices:
+            # Objects are opened relative to their episode's group, one episode at a time: HDF5 slows down a lot
+            # with thousands of open objects, and paths from the root search the file's large root group.
+            group = h5py.h5g.open(file.id, f"episode_{index}".encode())
+            episode: dict[str, Any] = {"id": int(index)}
+            for name in fields:
+                episode[name.decode()] = read(group, name)
+            if obs_keys:
+                episode["observations"] = {k: read(group, name) for k, name in obs_names.items()}
+            else:
+                episode["observations"] = read(group, b"observations")
+            yield episode

@@ -46,6 +46,17 @@ def _check_action_space(action_space: spaces.Space, source: str) -> None:
         raise ValueError(f"{source} has an unbounded action space {action_space}; its bounds must be finite.")
 
 
+def _check_episode_lengths(data: OfflineData, context_len: int) -> None:
+    # One-step episodes are valid data, but when every episode has one step a transformer never sees a history:
+    # most often the episodes were split per transition when the dataset was made.
+    if context_len > 1 and int(data.episode_lengths.max()) == 1:
+        raise ValueError(
+            f"Dataset '{data.dataset_id}' has only episodes of 1 step, so a transformer with context_len="
+            f"{context_len} never sees a history. Record whole episodes in the dataset (one Minari episode per "
+            "env episode, not per transition), or train a Markov policy (IQL, or context_len=1)."
+        )
+
+
 class OfflineAlgorithm(BaseAlgorithm):
     """
     Base of the offline algorithms: a dataset in, ``learn()`` over gradient steps of the low-level transformer.
@@ -111,6 +122,7 @@ class OfflineAlgorithm(BaseAlgorithm):
         )
         if data is not None:
             _check_action_space(data.action_space, f"Dataset '{data.dataset_id}'")
+            _check_episode_lengths(data, context_len)
         super().__init__(
             policy=policy,
             env=env,

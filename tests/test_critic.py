@@ -44,3 +44,62 @@ def test_iql_recovers_chain_values():
         adv = critic.advantage(th.as_tensor(states2), th.as_tensor(actions)).numpy()
     np.testing.assert_allclose(v, gamma ** np.arange(n - 1, -1, -1), atol=0.08)
     assert np.all(adv[:n] > adv[n:])
+
+
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_ensemble_members_are_independent_mlps(layer_norm):
+    """Each member of the batched ensemble computes exactly the MLP of `mlp` with that member's weights."""
+    from sb3_adt.critics.iql import EnsembleMLP, mlp
+
+    th.manual_seed(0)
+    ensemble = EnsembleMLP(2, 5, 3, [16, 8], layer_norm=layer_norm)
+    with th.no_grad():
+        for p in ensemble.parameters():
+            p.add_(th.randn_like(p) * 0.1)  # LayerNorm affine parameters away from their ones and zeros
+    x = th.randn(4, 7, 5)
+    out = ensemble(x)
+    assert out.shape == (2, 4, 7, 3)
+    assert not th.allclose(out[0], out[1]), "members are initialized independently"
+    for i in range(2):
+        net = mlp(5, 3, [16, 8], layer_norm=layer_norm)
+        linears = [m for m in net if isinstance(m, th.nn.Linear)]
+        norms = [m for m in net if isinstance(m, th.nn.LayerNorm)]
+        with th.no_grad():
+            for j, linear in enumerate(linears):
+                linear.weight.copy_(ensemble.weights[j][i].T)
+                linear.bias.copy_(ensemble.biases[j][i, 0])
+            for j, norm in enumerate(norms):
+                norm.weight.copy_(ensemble.norm_weights[j][i, 0])
+                norm.bias.copy_(ensemble.norm_biases[j][i, 0])
+        th.testing.assert_close(out[i], net(x), rtol=1e-5, atol=1e-6)
+
+
+def test_iql_twin_q_and_target_update():
+    th.manual_seed(0)
+    critic = IQLCritic(3, 2, net_arch=[8], polyak=0.25)
+    s, a = th.randn(6, 3), th.randn(6, 2)
+    q1, q2 = critic.q_nets(th.cat([s, a], -1)).squeeze(-1)
+    th.testing.assert_close(critic.q_value(s, a, target=False), th.min(q1, q2))
+    before = [p.clone() for p in critic.q_targets.parameters()]
+    batch = TransitionSampler(s.numpy(), a.numpy(), np.ones(6), s.numpy(), np.zeros(6), seed=0).sample(6)
+    logs = critic.train_step(batch)
+    assert set(logs) == {"v_loss", "q_loss", "v_mean"} and all(np.isfinite(float(v)) for v in logs.values())
+    for old, target, online in zip(before, critic.q_targets.parameters(), critic.q_nets.parameters(), strict=True):
+        th.testing.assert_close(target, 0.75 * old + 0.25 * online)
+    assert not any(p.requires_grad for p in critic.q_targets.parameters())
+    assert critic.q_optimizer.defaults["fused"] and critic.v_optimizer.defaults["fused"]
+
+
+def test_ensemble_draws_the_initialization_of_separate_mlps():
+    """A seed gives the twin Q the weights two `mlp` networks built one after the other get."""
+    from sb3_adt.critics.iql import EnsembleMLP, mlp
+
+    th.manual_seed(3)
+    ensemble = EnsembleMLP(2, 5, 1, [16, 8], layer_norm=True)
+    th.manual_seed(3)
+    nets = [mlp(5, 1, [16, 8], layer_norm=True) for _ in range(2)]
+    for i, net in enumerate(nets):
+        linears = [m for m in net if isinstance(m, th.nn.Linear)]
+        for j, linear in enumerate(linears):
+            th.testing.assert_close(ensemble.weights[j][i], linear.weight.T, rtol=0, atol=0)
+            th.testing.assert_close(ensemble.biases[j][i, 0], linear.bias, rtol=0, atol=0)

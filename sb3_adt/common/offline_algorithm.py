@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import time
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 import minari
 import numpy as np
@@ -46,6 +47,19 @@ def _check_action_space(action_space: spaces.Space, source: str) -> None:
         raise ValueError(f"{source} has an unbounded action space {action_space}; its bounds must be finite.")
 
 
+def bf16_is_fast(device: th.device | str) -> bool:
+    """
+    Whether bfloat16 matmuls run natively on ``device``: a CUDA device that supports bf16, or a CPU with AMX or
+    AVX-512 BF16 (elsewhere autocast emulates bf16 and is slower than fp32).
+    """
+    device = th.device(device)
+    if device.type == "cuda":
+        return th.cuda.is_available() and th.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        return bool(th.cpu._is_amx_tile_supported() or th.cpu._is_avx512_bf16_supported())
+    return False
+
+
 def _check_episode_lengths(data: OfflineData, context_len: int) -> None:
     # One-step episodes are valid data, but when every episode has one step a transformer never sees a history:
     # most often the episodes were split per transition when the dataset was made.
@@ -75,8 +89,10 @@ class OfflineAlgorithm(BaseAlgorithm):
     :param context_len: K, timesteps per segment
     :param warmup_steps: linear learning-rate warm-up of the transformer
     :param max_grad_norm: gradient clipping of the transformer
-    :param bf16: run the transformer's training forward pass under bfloat16 autocast (about 1.5x faster on CPUs
-        with AMX or AVX-512 BF16, slower on others; weights and optimizer stay fp32)
+    :param bf16: run the transformer's training forward pass under bfloat16 autocast: ``True``, ``False``, or
+        ``"auto"`` (on where :func:`bf16_is_fast`: CUDA devices with bf16, CPUs with AMX or AVX-512 BF16). The
+        weights, the optimizer and the loss stay fp32 (1.5x faster on a CPU with AMX, slower on CPUs without).
+        ``tests/test_speed.py`` checks that V-ADT learns as well with it as without.
     :param critic_steps: gradient steps of the critic pretraining
     :param critic_batch_size: critic minibatch size (transitions)
     :param reward_scale: critic rewards are ``reward * reward_scale + reward_shift``
@@ -102,7 +118,7 @@ class OfflineAlgorithm(BaseAlgorithm):
         context_len: int = 20,
         warmup_steps: int = 10_000,
         max_grad_norm: float = 0.25,
-        bf16: bool = False,
+        bf16: bool | Literal["auto"] = False,
         critic_steps: int = 1_000_000,
         critic_batch_size: int = 256,
         reward_scale: float = 1.0,
@@ -120,6 +136,8 @@ class OfflineAlgorithm(BaseAlgorithm):
             if isinstance(dataset, OfflineData) or dataset is None
             else OfflineData.from_minari(dataset, download)
         )
+        if bf16 not in (True, False, "auto"):
+            raise ValueError(f"bf16 must be True, False or 'auto', got {bf16!r}")
         if data is not None:
             _check_action_space(data.action_space, f"Dataset '{data.dataset_id}'")
             _check_episode_lengths(data, context_len)
@@ -313,8 +331,9 @@ class OfflineAlgorithm(BaseAlgorithm):
             logs = self._critic_update(sampler)
             self._critic_num_timesteps += 1
             if (step + 1) % log_every == 0 or step + 1 == self.critic_steps:
+                # The critics return tensors: only logged steps wait for the device.
                 for key, value in logs.items():
-                    self.logger.record(f"critic/{key}", value)
+                    self.logger.record(f"critic/{key}", float(value))
                 self.logger.record("critic/steps", self._critic_num_timesteps)
                 self.logger.record("critic/steps_per_second", (step + 1) / max(time.time() - start, 1e-9))
                 self.logger.dump(step=self._critic_num_timesteps)
@@ -328,21 +347,32 @@ class OfflineAlgorithm(BaseAlgorithm):
             group["lr"] = lr
         return lr
 
-    def train_step(self) -> dict[str, float]:
-        """One gradient step of the low-level transformer on a batch of relabeled segments."""
+    @property
+    def bf16_enabled(self) -> bool:
+        """Whether the transformer trains under bfloat16 autocast on this model's device (``bf16`` resolved)."""
+        return bf16_is_fast(self.device) if self.bf16 == "auto" else bool(self.bf16)
+
+    def train_step(self) -> dict[str, th.Tensor | float]:
+        """
+        One gradient step of the low-level transformer on a batch of relabeled segments.
+
+        Only the forward pass runs under autocast; the loss is computed in fp32 and the fp32 master weights are
+        updated. The loss is returned as a tensor, so that nothing waits for the device until it is logged.
+        """
         assert self._segment_sampler is not None
         self.policy.set_training_mode(True)
         batch = self._segment_sampler.sample(self.batch_size)
-        with th.autocast(device_type=self.device.type, dtype=th.bfloat16, enabled=self.bf16):
+        with th.autocast(device_type=self.device.type, dtype=th.bfloat16, enabled=self.bf16_enabled):
             pred = self.policy.transformer(batch.prompts, batch.states, batch.actions, batch.timesteps)
         loss = weighted_regression(pred.float(), batch.actions, batch.weights, batch.masks)
         lr = self._update_learning_rate_warmup()
-        self.policy.optimizer.zero_grad()
+        self.policy.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        th.nn.utils.clip_grad_norm_(self.policy.transformer.parameters(), self.max_grad_norm)
+        if math.isfinite(self.max_grad_norm):
+            th.nn.utils.clip_grad_norm_(self.policy.transformer.parameters(), self.max_grad_norm, foreach=True)
         self.policy.optimizer.step()
         self._n_updates += 1
-        return {"actor_loss": loss.item(), "learning_rate": lr}
+        return {"actor_loss": loss.detach(), "learning_rate": lr}
 
     def _setup_learn(
         self,
@@ -380,7 +410,7 @@ class OfflineAlgorithm(BaseAlgorithm):
         self.logger.record("time/time_elapsed", int(elapsed), exclude="tensorboard")
         self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
         for key, value in logs.items():
-            self.logger.record(f"train/{key}", value)
+            self.logger.record(f"train/{key}", float(value))
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.dump(step=self.num_timesteps)
 

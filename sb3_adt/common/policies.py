@@ -12,6 +12,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from sb3_adt.common.datasets import is_goal_space, state_space_dim
+from sb3_adt.common.optim import make_optimizer
 from sb3_adt.common.prompts import HighLevelPolicy
 from sb3_adt.common.transformer import CausalTransformer
 
@@ -91,7 +92,9 @@ class HierarchicalTransformerPolicy(BasePolicy):
             d_model=d_model, n_layers=n_layers, n_heads=n_heads, context_len=context_len, max_timestep=max_timestep,
             dropout=dropout, tokens_per_step=tokens_per_step, weight_decay=weight_decay, critic_kwargs=critic_kwargs,
         )  # fmt: skip
-        self.optimizer = optimizer_class(self.transformer.parameters(), lr=lr_schedule(1), weight_decay=weight_decay)
+        self.optimizer = make_optimizer(
+            optimizer_class, self.transformer.parameters(), lr=lr_schedule(1), weight_decay=weight_decay
+        )
 
     def make_critic(self, **critic_kwargs: Any) -> nn.Module | None:
         """The embedded critic (None for a critic-free policy such as DT's)."""

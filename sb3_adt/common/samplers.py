@@ -105,13 +105,16 @@ class SegmentSampler:
         self.episode_starts = np.asarray(episode_starts, dtype=np.int64)
         self.episode_lengths = np.asarray(episode_lengths, dtype=np.int64)
         self.episode_probs = self.episode_lengths / self.episode_lengths.sum()
+        # rng.choice(p=...) rebuilds this CDF on every call; the same draw from it is one searchsorted.
+        self._episode_cdf = np.cumsum(self.episode_probs)
+        self._episode_cdf /= self._episode_cdf[-1]
         self.context_len = context_len
         self.device = device
         self.rng = np.random.default_rng(seed)
         self._offsets = np.arange(context_len, dtype=np.int64)
 
     def sample(self, batch_size: int) -> SegmentBatch:
-        episodes = self.rng.choice(len(self.episode_lengths), size=batch_size, p=self.episode_probs)
+        episodes = self._episode_cdf.searchsorted(self.rng.random(batch_size), side="right")
         lengths = self.episode_lengths[episodes]
         starts = (self.rng.random(batch_size) * lengths).astype(np.int64)
         positions = starts[:, None] + self._offsets[None, :]

@@ -5,12 +5,12 @@ from __future__ import annotations
 import copy
 
 import torch as th
-from stable_baselines3.common.utils import polyak_update
 from torch import nn
 
 from sb3_adt.common.losses import awr_weights
+from sb3_adt.common.optim import make_optimizer
 from sb3_adt.common.samplers import GoalBatch
-from sb3_adt.critics.iql import mlp
+from sb3_adt.critics.iql import EnsembleMLP, mlp, soft_update
 
 
 class GaussianSubgoalPolicy(nn.Module):
@@ -60,7 +60,8 @@ class HIQLCritic(nn.Module):
     expectile weight of both heads follows the sign of the shared advantage ``r + gamma * mask * min_i Vbar_i(s', g)
     - mean_i Vbar_i(s, g)``, and V(s, g) is the mean of the two heads. The high-level policy is trained by
     advantage-weighted regression of the k-step jump with ``A = V(s_{t+k}, g) - V(s_t, g)`` and weights
-    ``min(exp(high_level_beta * A), weight_clip)``.
+    ``min(exp(high_level_beta * A), weight_clip)``. The twin heads are one :class:`~sb3_adt.critics.iql.EnsembleMLP`,
+    and ``train_step`` returns its logs as tensors (no wait for the device until they are logged).
 
     :param observation_dim: dimension of s (the observation, without the episode's goal), normalized
     :param goal_dim: dimension of g (the goal space), normalized
@@ -94,16 +95,16 @@ class HIQLCritic(nn.Module):
         high_level_net_arch = net_arch if high_level_net_arch is None else list(high_level_net_arch)
         self.gamma, self.expectile, self.polyak = gamma, expectile, polyak
         self.high_level_beta, self.weight_clip = high_level_beta, weight_clip
-        self.v_nets = nn.ModuleList([mlp(observation_dim + goal_dim, 1, net_arch, layer_norm=True) for _ in range(2)])
+        self.v_nets = EnsembleMLP(2, observation_dim + goal_dim, 1, net_arch, layer_norm=True)
         self.v_targets = copy.deepcopy(self.v_nets).requires_grad_(False)
         self.high_level_policy = GaussianSubgoalPolicy(observation_dim, goal_dim, subgoal_dim, high_level_net_arch)
-        self.value_optimizer = th.optim.Adam(self.v_nets.parameters(), lr=learning_rate)
-        self.high_level_optimizer = th.optim.Adam(self.high_level_policy.parameters(), lr=learning_rate)
+        self.value_optimizer = make_optimizer(th.optim.Adam, self.v_nets.parameters(), lr=learning_rate)
+        self.high_level_optimizer = make_optimizer(th.optim.Adam, self.high_level_policy.parameters(), lr=learning_rate)
 
     @staticmethod
-    def _heads(nets: nn.ModuleList, observations: th.Tensor, goals: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        x = th.cat([observations, goals], dim=-1)
-        return nets[0](x).squeeze(-1), nets[1](x).squeeze(-1)
+    def _heads(nets: EnsembleMLP, observations: th.Tensor, goals: th.Tensor) -> th.Tensor:
+        """Both heads V_1, V_2 (s, g), stacked: (2, ...)."""
+        return nets(th.cat([observations, goals], dim=-1)).squeeze(-1)
 
     def value(self, observations: th.Tensor, goals: th.Tensor, target: bool = False) -> th.Tensor:
         """V(s, g), the mean of the twin heads, (...,)."""
@@ -114,36 +115,42 @@ class HIQLCritic(nn.Module):
         """The high-level policy's k-step jump pi_h(s, g) (its mean), in the prompt space."""
         return self.high_level_policy(observations, goals)
 
-    def train_step(self, batch: GoalBatch) -> dict[str, float]:
+    def train_step(self, batch: GoalBatch) -> dict[str, th.Tensor]:
         """One gradient step of the value, the target update, then one step of the high-level policy."""
+        n = len(batch.observations)
+        goals2 = th.cat([batch.goals, batch.goals])
         with th.no_grad():
-            next_v1, next_v2 = self._heads(self.v_targets, batch.next_observations, batch.goals)
-            target_v = self.value(batch.observations, batch.goals, target=True)
+            # s' and s through the target heads in one pass.
+            next_v, here_v = self._heads(
+                self.v_targets, th.cat([batch.next_observations, batch.observations]), goals2
+            ).split(n, dim=1)
+            target_v = here_v.mean(0)
             discount = self.gamma * batch.masks
-            advantage = batch.rewards + discount * th.min(next_v1, next_v2) - target_v
-            targets = (batch.rewards + discount * next_v1, batch.rewards + discount * next_v2)
+            advantage = batch.rewards + discount * next_v.min(0).values - target_v
+            targets = batch.rewards + discount * next_v
         # Both heads are weighted by the sign of the shared target advantage, not by their own error (HIQL).
         weight = th.where(advantage >= 0, self.expectile, 1.0 - self.expectile)
         heads = self._heads(self.v_nets, batch.observations, batch.goals)
-        value_loss = sum((weight * (target - v).pow(2)).mean() for target, v in zip(targets, heads, strict=True))
-        self.value_optimizer.zero_grad()
+        # The sum over the two heads of their weighted mean squared errors.
+        value_loss = (weight * (targets - heads).pow(2)).mean(-1).sum()
+        self.value_optimizer.zero_grad(set_to_none=True)
         value_loss.backward()
         self.value_optimizer.step()
-        polyak_update(self.v_nets.parameters(), self.v_targets.parameters(), self.polyak)
+        soft_update(self.v_nets, self.v_targets, self.polyak)
 
         with th.no_grad():
-            high_advantage = self.value(batch.subgoal_observations, batch.goals) - self.value(
-                batch.observations, batch.goals
-            )
-            weights = awr_weights(high_advantage, self.high_level_beta, self.weight_clip)
+            sub_v, here_v = self._heads(
+                self.v_nets, th.cat([batch.subgoal_observations, batch.observations]), goals2
+            ).split(n, dim=1)
+            weights = awr_weights(sub_v.mean(0) - here_v.mean(0), self.high_level_beta, self.weight_clip)
         log_prob = self.high_level_policy.log_prob(batch.observations, batch.goals, batch.subgoal_targets)
         high_level_loss = -(weights * log_prob).mean()
-        self.high_level_optimizer.zero_grad()
+        self.high_level_optimizer.zero_grad(set_to_none=True)
         high_level_loss.backward()
         self.high_level_optimizer.step()
         return {
-            "value_loss": value_loss.item() / 2,
-            "v_mean": heads[0].mean().item(),
-            "high_level_loss": high_level_loss.item(),
-            "high_level_weight_mean": weights.mean().item(),
+            "value_loss": value_loss.detach() / 2,
+            "v_mean": heads[0].detach().mean(),
+            "high_level_loss": high_level_loss.detach(),
+            "high_level_weight_mean": weights.mean(),
         }

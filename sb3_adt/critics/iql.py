@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import copy
+import math
 
 import torch as th
 import torch.nn.functional as F
 from stable_baselines3.common.torch_layers import create_mlp
-from stable_baselines3.common.utils import polyak_update
 from torch import nn
 
+from sb3_adt.common.optim import make_optimizer
 from sb3_adt.common.samplers import TransitionBatch
 
 
@@ -29,12 +30,73 @@ def mlp(input_dim: int, output_dim: int, net_arch: list[int], layer_norm: bool =
     return nn.Sequential(*layers, nn.Linear(input_dim, output_dim))
 
 
+class EnsembleMLP(nn.Module):
+    """
+    ``n_members`` independent MLPs on the same input, evaluated together: one batched matmul per layer
+    (``torch.baddbmm`` over stacked weights) instead of one small matmul per member and layer.
+
+    Each member is the MLP of :func:`mlp` (ReLU, or Linear-LayerNorm-GELU with ``layer_norm``), initialized as
+    ``n_members`` such MLPs built one after the other would be.
+
+    :param n_members: number of MLPs
+    :param input_dim: input dimension
+    :param output_dim: output dimension of each member
+    :param net_arch: hidden layers
+    :param layer_norm: LayerNorm and GELU after each hidden layer instead of ReLU
+    """
+
+    def __init__(
+        self, n_members: int, input_dim: int, output_dim: int, net_arch: list[int], layer_norm: bool = False
+    ) -> None:
+        super().__init__()
+        self.n_members, self.layer_norm = n_members, layer_norm
+        dims = [input_dim, *net_arch, output_dim]
+        layers = list(zip(dims[:-1], dims[1:], strict=True))
+        weights: list[list[th.Tensor]] = [[] for _ in layers]
+        biases: list[list[th.Tensor]] = [[] for _ in layers]
+        # nn.Linear's initialization, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), drawn in the order in which building the
+        # members one after the other with `mlp` draws it: a seed gives the same networks as separate MLPs.
+        for _ in range(n_members):
+            for j, (fan_in, fan_out) in enumerate(layers):
+                bound = 1.0 / math.sqrt(fan_in)
+                weights[j].append(th.empty(fan_out, fan_in).uniform_(-bound, bound).T)
+                biases[j].append(th.empty(1, fan_out).uniform_(-bound, bound))
+        self.weights = nn.ParameterList([nn.Parameter(th.stack(w)) for w in weights])
+        self.biases = nn.ParameterList([nn.Parameter(th.stack(b)) for b in biases])
+        if layer_norm:
+            self.norm_weights = nn.ParameterList([nn.Parameter(th.ones(n_members, 1, d)) for d in net_arch])
+            self.norm_biases = nn.ParameterList([nn.Parameter(th.zeros(n_members, 1, d)) for d in net_arch])
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        """Outputs of every member for inputs ``x`` of shape (..., input_dim): (n_members, ..., output_dim)."""
+        lead = x.shape[:-1]
+        h = x.reshape(1, -1, x.shape[-1]).expand(self.n_members, -1, -1)
+        last = len(self.weights) - 1
+        for i, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = th.baddbmm(bias, h, weight)
+            if i < last:
+                if self.layer_norm:
+                    h = F.layer_norm(h, h.shape[-1:]) * self.norm_weights[i] + self.norm_biases[i]
+                    h = F.gelu(h)
+                else:
+                    h = F.relu(h)
+        return h.reshape(self.n_members, *lead, -1)
+
+
+@th.no_grad()
+def soft_update(online: nn.Module, target: nn.Module, polyak: float) -> None:
+    """Polyak averaging ``target <- (1 - polyak) * target + polyak * online``, one multi-tensor lerp for all."""
+    th._foreach_lerp_(list(target.parameters()), list(online.parameters()), polyak)
+
+
 class IQLCritic(nn.Module):
     """
     Implicit Q-learning critic (Kostrikov et al., 2022): the in-sample optimal values V*(s) and Q*(s, a).
 
     ``L_V = E[L2_tau(min_i Qbar_i(s, a) - V(s))]`` and ``L_Q = E[(r + gamma (1 - done) V(s') - Q_i(s, a))^2]``,
-    with Polyak-averaged target Q networks.
+    with Polyak-averaged target Q networks. The twin Q is one :class:`EnsembleMLP` of two members (one batched
+    matmul per layer for both), and ``train_step`` returns its logs as tensors, so that nothing waits for the
+    device until they are logged.
 
     :param state_dim: dimension of the (normalized) state
     :param action_dim: dimension of the action (scaled to [-1, 1])
@@ -58,11 +120,11 @@ class IQLCritic(nn.Module):
         super().__init__()
         net_arch = [256, 256] if net_arch is None else net_arch
         self.gamma, self.tau, self.polyak = gamma, tau, polyak
-        self.q_nets = nn.ModuleList([mlp(state_dim + action_dim, 1, net_arch) for _ in range(2)])
+        self.q_nets = EnsembleMLP(2, state_dim + action_dim, 1, net_arch)
         self.q_targets = copy.deepcopy(self.q_nets).requires_grad_(False)
         self.v_net = mlp(state_dim, 1, net_arch)
-        self.q_optimizer = th.optim.Adam(self.q_nets.parameters(), lr=learning_rate)
-        self.v_optimizer = th.optim.Adam(self.v_net.parameters(), lr=learning_rate)
+        self.q_optimizer = make_optimizer(th.optim.Adam, self.q_nets.parameters(), lr=learning_rate)
+        self.v_optimizer = make_optimizer(th.optim.Adam, self.v_net.parameters(), lr=learning_rate)
 
     def value(self, states: th.Tensor) -> th.Tensor:
         """V(s), shape (...,)."""
@@ -70,30 +132,31 @@ class IQLCritic(nn.Module):
 
     def q_value(self, states: th.Tensor, actions: th.Tensor, target: bool = True) -> th.Tensor:
         """min_i Q_i(s, a), from the target networks by default (as IQL's V loss and advantages use)."""
-        sa = th.cat([states, actions], dim=-1)
         nets = self.q_targets if target else self.q_nets
-        return th.min(nets[0](sa), nets[1](sa)).squeeze(-1)
+        q1, q2 = nets(th.cat([states, actions], dim=-1)).squeeze(-1)
+        return th.min(q1, q2)
 
     def advantage(self, states: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """A(s, a) = Q(s, a) - V(s), on unscaled values."""
         return self.q_value(states, actions) - self.value(states)
 
-    def train_step(self, batch: TransitionBatch) -> dict[str, float]:
-        """One gradient step of V then Q, then the target update; returns the losses."""
+    def train_step(self, batch: TransitionBatch) -> dict[str, th.Tensor]:
+        """One gradient step of V then Q, then the target update; returns the losses (0-dim tensors)."""
         with th.no_grad():
             target_q = self.q_value(batch.states, batch.actions)
         v = self.value(batch.states)
         v_loss = expectile_loss(target_q - v, self.tau)
-        self.v_optimizer.zero_grad()
+        self.v_optimizer.zero_grad(set_to_none=True)
         v_loss.backward()
         self.v_optimizer.step()
 
         with th.no_grad():
             target = batch.rewards + self.gamma * (1.0 - batch.terminals) * self.value(batch.next_states)
-        sa = th.cat([batch.states, batch.actions], dim=-1)
-        q_loss = sum(F.mse_loss(q(sa).squeeze(-1), target) for q in self.q_nets)
-        self.q_optimizer.zero_grad()
+        q = self.q_nets(th.cat([batch.states, batch.actions], dim=-1)).squeeze(-1)
+        # The sum over the two heads of their mean squared errors.
+        q_loss = (q - target).pow(2).mean(-1).sum()
+        self.q_optimizer.zero_grad(set_to_none=True)
         q_loss.backward()
         self.q_optimizer.step()
-        polyak_update(self.q_nets.parameters(), self.q_targets.parameters(), self.polyak)
-        return {"v_loss": v_loss.item(), "q_loss": q_loss.item() / 2, "v_mean": v.mean().item()}
+        soft_update(self.q_nets, self.q_targets, self.polyak)
+        return {"v_loss": v_loss.detach(), "q_loss": q_loss.detach() / 2, "v_mean": v.detach().mean()}

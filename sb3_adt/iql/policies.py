@@ -9,6 +9,7 @@ from gymnasium import spaces
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
+from sb3_adt.common.optim import make_optimizer
 from sb3_adt.critics.iql import mlp
 from sb3_adt.vadt.policies import VADTPolicy
 
@@ -51,7 +52,9 @@ def install_mlp_actor(
     """
     policy.net_arch = [256, 256] if net_arch is None else list(net_arch)
     policy.transformer = MlpActor(policy.state_dim, policy.high_level.prompt_dim, policy.action_dim, policy.net_arch)
-    policy.optimizer = optimizer_class(policy.transformer.parameters(), lr=lr_schedule(1), weight_decay=weight_decay)
+    policy.optimizer = make_optimizer(
+        optimizer_class, policy.transformer.parameters(), lr=lr_schedule(1), weight_decay=weight_decay
+    )
     policy._arch.update(net_arch=policy.net_arch)
     for key in ("d_model", "n_layers", "n_heads", "context_len", "tokens_per_step", "dropout"):
         policy._arch.pop(key, None)

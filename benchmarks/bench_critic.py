@@ -14,7 +14,6 @@ import argparse
 import copy
 import time
 
-import numpy as np
 import torch as th
 import torch.nn.functional as F
 from stable_baselines3.common.utils import polyak_update
@@ -124,7 +123,7 @@ def main() -> None:
 
     cases = {
         "IQL critic": (IQLCritic(11, 3, [256, 256]), ReferenceIQL(11, 3, [256, 256]), iql_batch),
-        # "HIQL critic": (HIQLCritic(4, 2, 4, [512, 512, 512]), ReferenceHIQL(4, 2, [512, 512, 512]), hiql_batch),
+        "HIQL critic": (HIQLCritic(4, 2, 4, [512, 512, 512]), ReferenceHIQL(4, 2, [512, 512, 512]), hiql_batch),
     }
     print(f"batch {b}, {args.threads} thread(s), torch {th.__version__}, {args.steps} steps x {args.rounds} rounds")
     for name, (critic, reference, make_batch) in cases.items():
@@ -132,8 +131,9 @@ def main() -> None:
         for _ in range(args.rounds):
             ours.append(steps_per_second(critic.train_step, make_batch, args.steps))
             ref.append(steps_per_second(reference.train_step, make_batch, args.steps))
+        ratios = ", ".join(f"{o / r:.2f}" for o, r in zip(ours, ref, strict=True))
         print(f"{name}: {max(ours):.1f} steps/s; previous implementation {max(ref):.1f} steps/s; "
-              f"speed-up {max(ours) / max(ref):.2f}x (rounds: {', '.join(f'{o / r:.2f}' for o, r in zip(ours, ref))})")  # fmt: skip
+              f"speed-up {max(ours) / max(ref):.2f}x (per round: {ratios})")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -56,7 +56,9 @@ def bf16_is_fast(device: th.device | str) -> bool:
     if device.type == "cuda":
         return th.cuda.is_available() and th.cuda.is_bf16_supported()
     if device.type == "cpu":
-        return bool(th.cpu._is_amx_tile_supported() or th.cpu._is_avx512_bf16_supported())
+        # Private helpers of torch.cpu (torch >= 2.3); without them, assume emulated bf16.
+        checks = (getattr(th.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
+        return any(check is not None and check() for check in checks)
     return False
 
 

@@ -10,7 +10,7 @@ from torch import nn
 from sb3_adt.common.losses import awr_weights
 from sb3_adt.common.optim import make_optimizer
 from sb3_adt.common.samplers import GoalBatch
-from sb3_adt.critics.iql import EnsembleMLP, mlp, soft_update
+from sb3_adt.critics.iql import mlp, soft_update
 
 
 class GaussianSubgoalPolicy(nn.Module):
@@ -60,8 +60,8 @@ class HIQLCritic(nn.Module):
     expectile weight of both heads follows the sign of the shared advantage ``r + gamma * mask * min_i Vbar_i(s', g)
     - mean_i Vbar_i(s, g)``, and V(s, g) is the mean of the two heads. The high-level policy is trained by
     advantage-weighted regression of the k-step jump with ``A = V(s_{t+k}, g) - V(s_t, g)`` and weights
-    ``min(exp(high_level_beta * A), weight_clip)``. The twin heads are one :class:`~sb3_adt.critics.iql.EnsembleMLP`,
-    and ``train_step`` returns its logs as tensors (no wait for the device until they are logged).
+    ``min(exp(high_level_beta * A), weight_clip)``. ``train_step`` returns its logs as tensors (no wait for the
+    device until they are logged).
 
     :param observation_dim: dimension of s (the observation, without the episode's goal), normalized
     :param goal_dim: dimension of g (the goal space), normalized
@@ -95,16 +95,19 @@ class HIQLCritic(nn.Module):
         high_level_net_arch = net_arch if high_level_net_arch is None else list(high_level_net_arch)
         self.gamma, self.expectile, self.polyak = gamma, expectile, polyak
         self.high_level_beta, self.weight_clip = high_level_beta, weight_clip
-        self.v_nets = EnsembleMLP(2, observation_dim + goal_dim, 1, net_arch, layer_norm=True)
+        # Two separate networks, not an EnsembleMLP: with LayerNorm at width 512 the batched form was 10-20% slower
+        # on CPU (its per-member LayerNorm affine is extra passes over the activations).
+        self.v_nets = nn.ModuleList([mlp(observation_dim + goal_dim, 1, net_arch, layer_norm=True) for _ in range(2)])
         self.v_targets = copy.deepcopy(self.v_nets).requires_grad_(False)
         self.high_level_policy = GaussianSubgoalPolicy(observation_dim, goal_dim, subgoal_dim, high_level_net_arch)
         self.value_optimizer = make_optimizer(th.optim.Adam, self.v_nets.parameters(), lr=learning_rate)
         self.high_level_optimizer = make_optimizer(th.optim.Adam, self.high_level_policy.parameters(), lr=learning_rate)
 
     @staticmethod
-    def _heads(nets: EnsembleMLP, observations: th.Tensor, goals: th.Tensor) -> th.Tensor:
+    def _heads(nets: nn.ModuleList, observations: th.Tensor, goals: th.Tensor) -> th.Tensor:
         """Both heads V_1, V_2 (s, g), stacked: (2, ...)."""
-        return nets(th.cat([observations, goals], dim=-1)).squeeze(-1)
+        x = th.cat([observations, goals], dim=-1)
+        return th.stack([nets[0](x), nets[1](x)]).squeeze(-1)
 
     def value(self, observations: th.Tensor, goals: th.Tensor, target: bool = False) -> th.Tensor:
         """V(s, g), the mean of the twin heads, (...,)."""

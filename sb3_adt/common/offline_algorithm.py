@@ -15,10 +15,11 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Conve
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import check_for_correct_spaces, configure_logger
 
-from sb3_adt.common.datasets import OfflineData
+from sb3_adt.common.datasets import GOAL_KEYS, OfflineData, is_goal_space, load_minari
 from sb3_adt.common.losses import weighted_regression
 from sb3_adt.common.policies import HierarchicalTransformerPolicy
 from sb3_adt.common.samplers import SegmentSampler, TransitionSampler
+from sb3_adt.common.validation import check_finite, check_int, check_learning_rate, check_positive
 
 ENV_HINT = (
     "Pass an env of the task the dataset was collected on (for a Minari dataset: "
@@ -44,6 +45,33 @@ def _check_action_space(action_space: spaces.Space, source: str) -> None:
         )
     if not np.all(np.isfinite(action_space.low)) or not np.all(np.isfinite(action_space.high)):
         raise ValueError(f"{source} has an unbounded action space {action_space}; its bounds must be finite.")
+
+
+def _check_observation_space(observation_space: spaces.Space, source: str) -> None:
+    """Refuse observations that the MLP critics and the transformer, which take flat vector states, cannot take."""
+    parts = (
+        {k: observation_space[k] for k in GOAL_KEYS} if is_goal_space(observation_space) else {"": observation_space}
+    )
+    for key, space in parts.items():
+        under = f" under '{key}'" if key else ""
+        if isinstance(space, spaces.Box) and len(space.shape) == 3 and space.dtype == np.uint8:
+            raise ValueError(
+                f"{source} has image observations {space}{under}; sb3_adt's critic and transformer take flat vector "
+                "states. Encode the images into feature vectors first (e.g. with a pretrained encoder) and record "
+                "the dataset and the env with those, or flatten them (gymnasium.wrappers.FlattenObservation)."
+            )
+        if not isinstance(space, spaces.Box):
+            raise ValueError(
+                f"{source} has observation space {space}{under}; sb3_adt takes Box (vector) observations or goal "
+                f"dicts with keys {GOAL_KEYS}. "
+                "One-hot encode discrete observations into a Box first (e.g. with a gymnasium ObservationWrapper), "
+                "for the dataset and the env alike."
+            )
+
+
+def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space, source: str) -> None:
+    _check_observation_space(observation_space, source)
+    _check_action_space(action_space, source)
 
 
 class OfflineAlgorithm(BaseAlgorithm):
@@ -104,13 +132,23 @@ class OfflineAlgorithm(BaseAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        data = (
-            dataset
-            if isinstance(dataset, OfflineData) or dataset is None
-            else OfflineData.from_minari(dataset, download)
-        )
-        if data is not None:
-            _check_action_space(data.action_space, f"Dataset '{data.dataset_id}'")
+        # Arguments first, so that a typo fails before a large dataset is read.
+        check_learning_rate("learning_rate", learning_rate)
+        check_int("batch_size", batch_size, 1)
+        check_int("context_len", context_len, 1)
+        check_int("warmup_steps", warmup_steps, 0)
+        check_positive("max_grad_norm", max_grad_norm)
+        check_int("critic_steps", critic_steps, 0)
+        check_int("critic_batch_size", critic_batch_size, 1)
+        check_finite("reward_scale", reward_scale)
+        check_finite("reward_shift", reward_shift)
+        if dataset is not None and not isinstance(dataset, OfflineData):
+            dataset = load_minari(dataset, download)
+        if dataset is not None:
+            name = dataset.id if isinstance(dataset, minari.MinariDataset) else dataset.dataset_id
+            # Before flattening: an image dataset is refused without being read.
+            _check_spaces(dataset.observation_space, dataset.action_space, f"Dataset '{name}'")
+        data = OfflineData.from_minari(dataset) if isinstance(dataset, minari.MinariDataset) else dataset
         super().__init__(
             policy=policy,
             env=env,
@@ -135,14 +173,15 @@ class OfflineAlgorithm(BaseAlgorithm):
         self.critic_pretrained = False
         self._critic_num_timesteps = 0
         self._segment_sampler: SegmentSampler | None = None
+        if self.env is not None:
+            # The env's own spaces first: "images are not supported" says more than "spaces do not match".
+            _check_spaces(self.env.observation_space, self.env.action_space, "The env")
         if data is not None:
             self.dataset_id = data.dataset_id
             self.max_timestep = int(data.episode_lengths.max()) + 1
             if self.env is not None:
                 self._check_env(self.env, data.observation_space, data.action_space)
             self.observation_space, self.action_space = data.observation_space, data.action_space
-        elif self.env is not None:
-            _check_action_space(self.env.action_space, "The env")
         if _init_setup_model:
             self._setup_model()
 

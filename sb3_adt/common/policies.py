@@ -14,6 +14,7 @@ from torch import nn
 from sb3_adt.common.datasets import is_goal_space, state_space_dim
 from sb3_adt.common.prompts import HighLevelPolicy
 from sb3_adt.common.transformer import CausalTransformer
+from sb3_adt.common.validation import check_range
 
 
 class TransformerContext(NamedTuple):
@@ -67,6 +68,7 @@ class HierarchicalTransformerPolicy(BasePolicy):
         critic_kwargs: dict[str, Any] | None = None,
         optimizer_class: type[th.optim.Optimizer] = th.optim.AdamW,
     ) -> None:
+        check_range("weight_decay", weight_decay, 0.0)
         super().__init__(observation_space, action_space, squash_output=True)
         self.state_dim = state_space_dim(observation_space)
         self.action_dim = int(np.prod(action_space.shape))

@@ -6,11 +6,12 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
+from sb3_adt.common.validation import check_int, check_range
+
 
 class CausalSelfAttention(nn.Module):
     def __init__(self, d_model: int, n_heads: int, dropout: float) -> None:
         super().__init__()
-        assert d_model % n_heads == 0, "d_model must be divisible by n_heads"
         self.n_heads = n_heads
         self.qkv = nn.Linear(d_model, 3 * d_model)
         self.proj = nn.Linear(d_model, d_model)
@@ -78,6 +79,20 @@ class CausalTransformer(nn.Module):
         tokens_per_step: int = 2,
     ) -> None:
         super().__init__()
+        check_int("state_dim", state_dim, 1)
+        check_int("prompt_dim", prompt_dim, 0)
+        check_int("action_dim", action_dim, 1)
+        check_int("d_model", d_model, 1)
+        check_int("n_layers", n_layers, 1)
+        check_int("n_heads", n_heads, 1)
+        if d_model % n_heads:
+            raise ValueError(
+                f"d_model must be divisible by n_heads, got d_model={d_model} and n_heads={n_heads} "
+                f"(e.g. d_model={n_heads * max(1, round(d_model / n_heads))})"
+            )
+        check_int("context_len", context_len, 1)
+        check_int("max_timestep", max_timestep, 1)
+        check_range("dropout", dropout, 0.0, 1.0, high_open=True)
         if tokens_per_step not in (2, 3):
             raise ValueError(f"tokens_per_step must be 2 or 3, got {tokens_per_step}")
         if tokens_per_step == 3 and prompt_dim == 0:

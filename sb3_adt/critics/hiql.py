@@ -10,6 +10,7 @@ from torch import nn
 
 from sb3_adt.common.losses import awr_weights
 from sb3_adt.common.samplers import GoalBatch
+from sb3_adt.common.validation import check_int, check_learning_rate, check_net_arch, check_positive, check_range
 from sb3_adt.critics.iql import mlp
 
 
@@ -90,6 +91,16 @@ class HIQLCritic(nn.Module):
         weight_clip: float = 100.0,
     ) -> None:
         super().__init__()
+        for name, dim in (("observation_dim", observation_dim), ("goal_dim", goal_dim), ("subgoal_dim", subgoal_dim)):
+            check_int(name, dim, 1)
+        check_net_arch("net_arch", net_arch)
+        check_net_arch("high_level_net_arch", high_level_net_arch)
+        check_learning_rate("learning_rate", learning_rate)
+        check_range("gamma", gamma, 0.0, 1.0, low_open=True)
+        check_range("expectile", expectile, 0.0, 1.0, low_open=True, high_open=True)
+        check_range("polyak", polyak, 0.0, 1.0, low_open=True)
+        check_positive("high_level_beta", high_level_beta)
+        check_positive("weight_clip", weight_clip)
         net_arch = [512, 512, 512] if net_arch is None else list(net_arch)
         high_level_net_arch = net_arch if high_level_net_arch is None else list(high_level_net_arch)
         self.gamma, self.expectile, self.polyak = gamma, expectile, polyak

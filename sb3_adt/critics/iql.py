@@ -11,6 +11,7 @@ from stable_baselines3.common.utils import polyak_update
 from torch import nn
 
 from sb3_adt.common.samplers import TransitionBatch
+from sb3_adt.common.validation import check_int, check_learning_rate, check_net_arch, check_range
 
 
 def expectile_loss(diff: th.Tensor, tau: float) -> th.Tensor:
@@ -56,6 +57,13 @@ class IQLCritic(nn.Module):
         polyak: float = 0.005,
     ) -> None:
         super().__init__()
+        check_int("state_dim", state_dim, 1)
+        check_int("action_dim", action_dim, 1)
+        check_net_arch("net_arch", net_arch)
+        check_learning_rate("learning_rate", learning_rate)
+        check_range("gamma", gamma, 0.0, 1.0, low_open=True)
+        check_range("tau", tau, 0.0, 1.0, low_open=True, high_open=True)
+        check_range("polyak", polyak, 0.0, 1.0, low_open=True)
         net_arch = [256, 256] if net_arch is None else net_arch
         self.gamma, self.tau, self.polyak = gamma, tau, polyak
         self.q_nets = nn.ModuleList([mlp(state_dim + action_dim, 1, net_arch) for _ in range(2)])

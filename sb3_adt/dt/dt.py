@@ -13,6 +13,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
 from sb3_adt.common.datasets import OfflineData
 from sb3_adt.common.offline_algorithm import OfflineAlgorithm
+from sb3_adt.common.validation import check_finite, check_positive
 from sb3_adt.dt.policies import DTPolicy
 
 
@@ -72,6 +73,9 @@ class DT(OfflineAlgorithm):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
+        if target_return is not None:
+            check_finite("target_return", target_return)
+        check_positive("return_scale", return_scale)
         kwargs["critic_steps"] = 0
         self.target_return = target_return
         self.return_scale = return_scale

@@ -14,6 +14,14 @@ from sb3_adt.common.datasets import OfflineData
 from sb3_adt.common.losses import awr_weights
 from sb3_adt.common.offline_algorithm import OfflineAlgorithm
 from sb3_adt.common.samplers import GoalSampler, check_goal_sampling, episode_last_rows, hindsight_subgoal_rows
+from sb3_adt.common.validation import (
+    check_choice,
+    check_int,
+    check_learning_rate,
+    check_net_arch,
+    check_positive,
+    check_range,
+)
 from sb3_adt.gadt.policies import GADTPolicy, check_goal_space
 
 
@@ -99,12 +107,20 @@ class GADT(OfflineAlgorithm):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
-        if low_level_loss not in ("awr", "regression"):
-            raise ValueError(f"low_level_loss must be 'awr' or 'regression', got {low_level_loss!r}")
-        if prompt_space not in ("observation", "goal"):
-            raise ValueError(f"prompt_space must be 'observation' or 'goal', got {prompt_space!r}")
+        check_choice("low_level_loss", low_level_loss, ("awr", "regression"))
+        check_choice("prompt_space", prompt_space, ("observation", "goal"))
+        check_int("way_steps", way_steps, 1)
         # Checked here too so that bad arguments fail at construction, not at the first learn().
         check_goal_sampling(way_steps, p_curr, p_traj, p_random, gamma)
+        check_positive("beta", beta)
+        check_positive("weight_clip", weight_clip)
+        check_positive("goal_radius", goal_radius)
+        check_range("expectile", expectile, 0.0, 1.0, low_open=True, high_open=True)
+        check_learning_rate("critic_learning_rate", critic_learning_rate)
+        check_range("critic_polyak", critic_polyak, 0.0, 1.0, low_open=True)
+        check_net_arch("critic_net_arch", critic_net_arch)
+        check_net_arch("high_level_net_arch", high_level_net_arch)
+        check_positive("high_level_beta", high_level_beta)
         self.way_steps = way_steps
         self.beta = beta
         self.prompt_space = prompt_space

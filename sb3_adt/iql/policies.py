@@ -9,6 +9,7 @@ from gymnasium import spaces
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
+from sb3_adt.common.validation import check_net_arch
 from sb3_adt.critics.iql import mlp
 from sb3_adt.vadt.policies import VADTPolicy
 
@@ -49,6 +50,7 @@ def install_mlp_actor(
     :param optimizer_class: optimizer class
     :param weight_decay: weight decay of the optimizer
     """
+    check_net_arch("net_arch", net_arch)
     policy.net_arch = [256, 256] if net_arch is None else list(net_arch)
     policy.transformer = MlpActor(policy.state_dim, policy.high_level.prompt_dim, policy.action_dim, policy.net_arch)
     policy.optimizer = optimizer_class(policy.transformer.parameters(), lr=lr_schedule(1), weight_decay=weight_decay)

@@ -14,6 +14,7 @@ from sb3_adt.common.datasets import OfflineData
 from sb3_adt.common.losses import awr_weights
 from sb3_adt.common.offline_algorithm import OfflineAlgorithm
 from sb3_adt.common.samplers import TransitionSampler
+from sb3_adt.common.validation import check_choice, check_learning_rate, check_net_arch, check_positive, check_range
 from sb3_adt.vadt.policies import VADTPolicy
 
 
@@ -80,8 +81,15 @@ class VADT(OfflineAlgorithm):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
-        if low_level_loss not in ("awr", "regression"):
-            raise ValueError(f"low_level_loss must be 'awr' or 'regression', got {low_level_loss!r}")
+        check_choice("low_level_loss", low_level_loss, ("awr", "regression"))
+        check_positive("beta", beta)
+        check_positive("value_prompt_scale", value_prompt_scale)
+        check_positive("weight_clip", weight_clip)
+        check_range("gamma", gamma, 0.0, 1.0, low_open=True)
+        check_range("expectile", expectile, 0.0, 1.0, low_open=True, high_open=True)
+        check_learning_rate("critic_learning_rate", critic_learning_rate)
+        check_range("critic_polyak", critic_polyak, 0.0, 1.0, low_open=True)
+        check_net_arch("critic_net_arch", critic_net_arch)
         self.beta = beta
         self.value_prompt_scale = value_prompt_scale
         self.train_prompt = train_prompt

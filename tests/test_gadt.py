@@ -211,7 +211,9 @@ def test_goal_sampler_checks_its_arguments():
 
 
 def test_needs_goal_observations(pendulum_dataset):
-    with pytest.raises(ValueError, match=r"G-ADT needs goal dict observations.*V-ADT"):
+    # The dataset path (the env path is in tests/test_validation.py).
+    why = rf"Dataset '{pendulum_dataset.id}' has .* G-ADT needs goal dict observations.*V-ADT"
+    with pytest.raises(ValueError, match=why):
         GADT(dataset=pendulum_dataset.id)
 
 

@@ -16,6 +16,7 @@ from minari.data_collector import EpisodeBuffer
 from sb3_adt import DT, GADT, IQL, VADT, DatasetNotFoundError
 from sb3_adt.benchmark.runner import build_kwargs
 from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, algorithm_applies, import_object
+from sb3_adt.common.transformer import CausalTransformer
 from sb3_adt.common.validation import check_int, check_net_arch, check_range
 from sb3_adt.critics.hiql import HIQLCritic
 from sb3_adt.critics.iql import IQLCritic
@@ -153,6 +154,8 @@ BAD_ARGUMENTS = [
     (GADT, dict(critic_learning_rate=-1.0), ValueError, r"critic_learning_rate must be > 0, got -1.0"),
     (GADT, dict(critic_polyak=0.0), ValueError, r"critic_polyak must be in \(0, 1\], got 0.0"),
     (GADT, dict(high_level_net_arch=[0]), ValueError, r"every layer size of high_level_net_arch .*>= 1, got 0"),
+    (GADT, dict(critic_net_arch=[512, -1]), ValueError, r"every layer size of critic_net_arch .*>= 1, got -1"),
+    (GADT, dict(prompt_space="latent"), ValueError, r"prompt_space must be one of 'observation', 'goal', got 'latent'"),
     (GADT, dict(low_level_loss="mse"), ValueError, r"low_level_loss must be one of 'awr', 'regression', got 'mse'"),
     (HIQL, dict(way_steps=-3), ValueError, r"way_steps must be an integer >= 1, got -3"),
     (HIQL, dict(batch_size=0), ValueError, r"batch_size must be an integer >= 1, got 0"),
@@ -202,15 +205,24 @@ def test_bad_policy_kwargs_are_refused(pendulum_dataset, cls, policy_kwargs, mat
         (lambda: IQLCritic(3, 1, learning_rate=0.0), r"learning_rate must be > 0, got 0.0"),
         (lambda: IQLCritic(3, 1, net_arch=[0]), r"every layer size of net_arch must be an integer >= 1, got 0"),
         (lambda: IQLCritic(0, 1), r"state_dim must be an integer >= 1, got 0"),
+        (lambda: IQLCritic(3, 0), r"action_dim must be an integer >= 1, got 0"),
         (lambda: HIQLCritic(4, 2, 4, expectile=0.0), r"expectile must be in \(0, 1\), got 0.0"),
         (lambda: HIQLCritic(4, 2, 4, gamma=2.0), r"gamma must be in \(0, 1\], got 2.0"),
         (lambda: HIQLCritic(4, 2, 4, polyak=0.0), r"polyak must be in \(0, 1\], got 0.0"),
         (lambda: HIQLCritic(4, 2, 4, high_level_beta=-1.0), r"high_level_beta must be > 0, got -1.0"),
         (lambda: HIQLCritic(4, 2, 4, weight_clip=0.0), r"weight_clip must be > 0, got 0.0"),
         (lambda: HIQLCritic(4, 0, 4), r"goal_dim must be an integer >= 1, got 0"),
+        (lambda: HIQLCritic(4, 2, 4, net_arch=[0]), r"every layer size of net_arch must be an integer >= 1, got 0"),
+        (lambda: HIQLCritic(4, 2, 4, high_level_net_arch=[8, 0]), r"every layer size of high_level_net_arch .* 0"),
+        (lambda: HIQLCritic(4, 2, 4, learning_rate=-1.0), r"learning_rate must be > 0, got -1.0"),
+        # The transformer on its own (the algorithms derive these from the spaces, or check them first).
+        (lambda: CausalTransformer(0, 1, 2), r"state_dim must be an integer >= 1, got 0"),
+        (lambda: CausalTransformer(3, -1, 2), r"prompt_dim must be an integer >= 0, got -1"),
+        (lambda: CausalTransformer(3, 1, 0), r"action_dim must be an integer >= 1, got 0"),
+        (lambda: CausalTransformer(3, 1, 2, context_len=0), r"context_len must be an integer >= 1, got 0"),
     ],
 )
-def test_critics_check_their_arguments(make, match):
+def test_critics_and_transformer_check_their_arguments(make, match):
     with pytest.raises(ValueError, match=match):
         make()
 

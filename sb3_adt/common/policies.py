@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -16,18 +16,87 @@ from sb3_adt.common.prompts import HighLevelPolicy
 from sb3_adt.common.transformer import CausalTransformer
 
 
-class TransformerContext(NamedTuple):
+class ContextOwner:
+    """The identity of a policy's contexts: ``predict`` accepts only the contexts that its own policy made."""
+
+    __slots__ = ("shapes",)
+
+    def __init__(self, **shapes: int) -> None:
+        self.shapes = shapes
+
+    def __repr__(self) -> str:
+        return ", ".join(f"{key} {value}" for key, value in self.shapes.items())
+
+
+class TransformerContext:
     """
     The context window carried between ``predict`` calls in ``state``, batched by env (like RecurrentPPO's LSTM
-    state). Row ``i`` holds ``lengths[i]`` valid timesteps, left-aligned; ``steps`` counts the episode's steps.
+    state). Row ``i`` holds ``lengths[i]`` valid timesteps, left-aligned and followed by zeros; ``steps`` counts
+    the episode's steps.
+
+    A context is immutable: ``predict`` returns a new one and never changes the one it was given, so a caller may
+    keep an old context and predict from it again (a copy is the context itself). The window stays on the
+    policy's device, as ``window`` (``[prompt ; state ; action]`` per timestep, actions scaled to [-1, 1]) and
+    ``window_timesteps``; ``prompts``, ``states``, ``actions`` and ``timesteps`` are numpy copies for reading.
+
+    :param owner: the identity of the policy that made it
+    :param window: (n_envs, K, prompt_dim + state_dim + action_dim)
+    :param window_timesteps: (n_envs, K) long
+    :param lengths: (n_envs,) valid timesteps per env
+    :param steps: (n_envs,) steps of the current episode per env
     """
 
-    states: np.ndarray  # (n_envs, K, state_dim)
-    prompts: np.ndarray  # (n_envs, K, prompt_dim)
-    actions: np.ndarray  # (n_envs, K, action_dim), scaled to [-1, 1]
-    timesteps: np.ndarray  # (n_envs, K)
-    lengths: np.ndarray  # (n_envs,)
-    steps: np.ndarray  # (n_envs,)
+    __slots__ = ("owner", "window", "window_timesteps", "lengths", "steps")
+
+    def __init__(
+        self,
+        owner: ContextOwner,
+        window: th.Tensor,
+        window_timesteps: th.Tensor,
+        lengths: np.ndarray,
+        steps: np.ndarray,
+    ) -> None:
+        self.owner, self.window, self.window_timesteps = owner, window, window_timesteps
+        self.lengths, self.steps = lengths, steps
+        for array in (lengths, steps):
+            array.flags.writeable = False
+
+    def __copy__(self) -> TransformerContext:
+        return self
+
+    def __deepcopy__(self, memo: dict) -> TransformerContext:
+        return self
+
+    @property
+    def n_envs(self) -> int:
+        return len(self.lengths)
+
+    def _read(self, start: int, stop: int) -> np.ndarray:
+        return self.window[..., start:stop].cpu().numpy().copy()
+
+    @property
+    def prompts(self) -> np.ndarray:
+        """(n_envs, K, prompt_dim)"""
+        return self._read(0, self.owner.shapes["prompt_dim"])
+
+    @property
+    def states(self) -> np.ndarray:
+        """(n_envs, K, state_dim), normalized"""
+        start = self.owner.shapes["prompt_dim"]
+        return self._read(start, start + self.owner.shapes["state_dim"])
+
+    @property
+    def actions(self) -> np.ndarray:
+        """(n_envs, K, action_dim), scaled to [-1, 1]"""
+        return self._read(self.window.shape[-1] - self.owner.shapes["action_dim"], self.window.shape[-1])
+
+    @property
+    def timesteps(self) -> np.ndarray:
+        """(n_envs, K)"""
+        return self.window_timesteps.cpu().numpy().copy()
+
+    def __repr__(self) -> str:
+        return f"TransformerContext({self.owner}; lengths={self.lengths.tolist()}, steps={self.steps.tolist()})"
 
 
 class HierarchicalTransformerPolicy(BasePolicy):
@@ -140,21 +209,138 @@ class HierarchicalTransformerPolicy(BasePolicy):
     def _predict(self, observation: PyTorchObs, deterministic: bool = True) -> th.Tensor:
         return self(observation, deterministic)
 
+    @property
+    def context_owner(self) -> ContextOwner:
+        """The identity that this policy's contexts carry (made on first use, so a copied policy gets its own)."""
+        owner = self.__dict__.get("_context_owner")
+        if owner is None:
+            owner = self._context_owner = ContextOwner(
+                state_dim=self.state_dim,
+                prompt_dim=self.high_level.prompt_dim,
+                action_dim=self.action_dim,
+                context_len=self.context_len,
+            )
+        return owner
+
     def initial_context(self, n_envs: int) -> TransformerContext:
-        k = self.context_len
+        """The empty context of ``n_envs`` envs, the state that ``predict`` starts from when given ``state=None``."""
+        k, width = self.context_len, self.high_level.prompt_dim + self.state_dim + self.action_dim
         return TransformerContext(
-            states=np.zeros((n_envs, k, self.state_dim), dtype=np.float32),
-            prompts=np.zeros((n_envs, k, self.high_level.prompt_dim), dtype=np.float32),
-            actions=np.zeros((n_envs, k, self.action_dim), dtype=np.float32),
-            timesteps=np.zeros((n_envs, k), dtype=np.int64),
+            self.context_owner,
+            th.zeros((n_envs, k, width), device=self.device),
+            th.zeros((n_envs, k), dtype=th.long, device=self.device),
             lengths=np.zeros(n_envs, dtype=np.int64),
             steps=np.zeros(n_envs, dtype=np.int64),
         )
 
+    def _observation_batch(self, observation: np.ndarray | dict[str, np.ndarray]) -> tuple[PyTorchObs, int, bool]:
+        """
+        The observations as float tensors on the device with a batch dimension, after checking them against the
+        observation space (whose errors say what was expected); also the number of envs and whether a batch came.
+        """
+        space = self.observation_space
+        if isinstance(space, spaces.Dict):
+            if not isinstance(observation, dict):
+                raise ValueError(
+                    f"predict() got a {type(observation).__name__} observation, but the observation space is a dict "
+                    f"with keys {list(space.spaces)}: pass a dict of arrays (one observation or a batch)."
+                )
+            if set(observation) != set(space.spaces):
+                raise ValueError(
+                    f"predict() got an observation dict with keys {sorted(observation)}, but the observation space "
+                    f"has keys {sorted(space.spaces)}."
+                )
+            arrays = {key: np.asarray(observation[key], dtype=np.float32) for key in space.spaces}
+            batched = {key: self._batch_dims(arrays[key], space[key], f"observation[{key!r}]") for key in arrays}
+            if len(set(batched.values())) > 1:
+                shapes = ", ".join(f"{key} {array.shape}" for key, array in arrays.items())
+                raise ValueError(
+                    f"predict() got observation entries for different numbers of envs ({shapes}): every key must "
+                    "hold one observation, or a batch of the same n_envs."
+                )
+            n = next(iter(batched.values()))
+            obs = {key: th.as_tensor(array, device=self.device).reshape(n or 1, *space[key].shape)
+                   for key, array in arrays.items()}  # fmt: skip
+        else:
+            if isinstance(observation, dict):
+                raise ValueError(f"predict() got a dict observation, but the observation space is {space}.")
+            array = np.asarray(observation, dtype=np.float32)
+            n = self._batch_dims(array, space, "the observation")
+            obs = th.as_tensor(array, device=self.device).reshape(n or 1, *space.shape)
+        return obs, n or 1, n is not None
+
+    @staticmethod
+    def _batch_dims(array: np.ndarray, space: spaces.Space, name: str) -> int | None:
+        """The batch size of an observation array (None for a single observation); an error for a wrong shape."""
+        if array.shape == space.shape:
+            return None
+        if array.ndim == len(space.shape) + 1 and array.shape[1:] == space.shape:
+            return array.shape[0]
+        dims = ", ".join(map(str, space.shape))
+        raise ValueError(
+            f"predict() got {name} of shape {array.shape}, but the observation space is {space}: pass one "
+            f"observation of shape {space.shape} or a batch of shape (n_envs, {dims})."
+        )
+
+    def _check_context(self, state: Any, n_envs: int) -> TransformerContext:
+        """``state`` as a context of this policy for ``n_envs`` envs (a new one for None), or an error that says why."""
+        if state is None:
+            return self.initial_context(n_envs)
+        fix = "pass state=None at the start of an episode, then the state that this model's predict() returned."
+        if not isinstance(state, TransformerContext):
+            raise ValueError(f"predict() got a state of type {type(state).__name__}, not a TransformerContext: {fix}")
+        owner = self.context_owner
+        if state.owner is not owner:
+            other = "with the same shapes" if state.owner.shapes == owner.shapes else f"({state.owner})"
+            raise ValueError(f"predict() got the context of another model {other}, not of this one ({owner}): {fix}")
+        if state.n_envs != n_envs:
+            raise ValueError(
+                f"The state holds the context of {state.n_envs} envs but {n_envs} observations came: {fix}"
+            )
+        if state.window.device != self.device:  # the policy was moved since
+            state = TransformerContext(owner, state.window.to(self.device), state.window_timesteps.to(self.device),
+                                       state.lengths.copy(), state.steps.copy())  # fmt: skip
+        return state
+
+    @staticmethod
+    def _per_env(values: Any, n_envs: int, name: str, dtype: type) -> np.ndarray:
+        array = np.asarray(values, dtype=dtype)
+        if array.size != n_envs:
+            raise ValueError(f"{name} has {array.size} values but {n_envs} observations came: pass one per env.")
+        return array.reshape(n_envs)
+
+    def _advance(
+        self, ctx: TransformerContext, item: th.Tensor, lengths: np.ndarray, steps: np.ndarray
+    ) -> tuple[th.Tensor, th.Tensor, np.ndarray]:
+        """
+        New window tensors with ``item`` (n, width) appended at each env's next position; the caller's stay unchanged.
+
+        :param lengths: per env, the valid timesteps before this one (0 after an episode start)
+        :param steps: per env, the episode's timestep of ``item``
+        :return: the window, its timesteps, and the position of ``item`` per env
+        """
+        k, n = self.context_len, len(lengths)
+        full = lengths == k
+        positions = np.minimum(lengths, k - 1)
+        timestep = th.as_tensor(steps, device=self.device)[:, None]
+        if full.all():
+            # The usual case past the first K steps: every window drops its oldest timestep.
+            window = th.cat([ctx.window[:, 1:], item[:, None]], dim=1)
+            return window, th.cat([ctx.window_timesteps[:, 1:], timestep], dim=1), positions
+        # Each env takes its own past (shifted by one where full), the item at its position, zeros after it.
+        slots = np.arange(k)
+        index = np.where(slots > positions[:, None], k + 1, slots + full[:, None])
+        index[np.arange(n), positions] = k
+        index = th.as_tensor(index, device=self.device)
+        rows = th.arange(n, device=self.device)[:, None]
+        window = th.cat([ctx.window, item[:, None], th.zeros_like(item)[:, None]], dim=1)[rows, index]
+        times = th.cat([ctx.window_timesteps, timestep, th.zeros_like(timestep)], dim=1)[rows, index]
+        return window, times, positions
+
     def predict(  # type: ignore[override]
         self,
         observation: np.ndarray | dict[str, np.ndarray],
-        state: tuple[np.ndarray, ...] | None = None,
+        state: TransformerContext | None = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = True,
         rewards: np.ndarray | None = None,
@@ -162,59 +348,54 @@ class HierarchicalTransformerPolicy(BasePolicy):
         """
         Act on the current observation given the context window in ``state``.
 
+        The transformer runs under ``th.inference_mode()`` on the context's tensors, which stay on the policy's
+        device, through :meth:`CausalTransformer.predict_last
+        <sb3_adt.common.transformer.CausalTransformer.predict_last>`: the action equals that of the training
+        forward on the same window, up to float rounding.
+
         :param observation: one observation or a batch from a VecEnv (dicts for goal envs)
-        :param state: the context returned by the previous call (None at the start)
+        :param state: the context returned by the previous call of this model's ``predict`` (None at the start)
         :param episode_start: per env, whether ``observation`` starts a new episode (its context is cleared)
         :param deterministic: unused, the low-level policy is deterministic
         :param rewards: per env, the reward received since the previous call; read only by prompts with
             ``uses_rewards`` (DT's return-to-go, decremented by it), ignored at an episode start; None counts as 0
-        :return: the actions and the new context
+        :return: the actions and the new context (the given one is never changed)
         """
         if isinstance(observation, tuple) and len(observation) == 2 and isinstance(observation[1], dict):
             raise ValueError(
                 "You passed the (observation, info) tuple from env.reset() to predict(); pass only the observation."
             )
-        self.set_training_mode(False)
-        obs_tensor, vectorized = self.obs_to_tensor(observation)
-        with th.no_grad():
-            new_state = self.obs_to_state(obs_tensor)
-            new_prompt = self.observation_prompt(obs_tensor, new_state)
-        n = new_state.shape[0]
-        ctx = self.initial_context(n) if state is None else TransformerContext(*(np.array(x) for x in state))
-        if ctx.lengths.shape[0] != n:
-            raise ValueError(f"The state holds the context of {ctx.lengths.shape[0]} envs but {n} observations came.")
+        obs, n, vectorized = self._observation_batch(observation)
+        ctx = self._check_context(state, n)
+        lengths, steps = ctx.lengths.copy(), ctx.steps.copy()
         if episode_start is not None:
-            reset = np.asarray(episode_start, dtype=bool).reshape(n)
-            ctx.lengths[reset] = 0
-            ctx.steps[reset] = 0
-        rows = np.arange(n)
-        if getattr(self.high_level, "uses_rewards", False):
-            # A return-to-go continues from the env's previous prompt, less the reward received since.
-            going = ctx.lengths > 0
-            received = np.zeros(n, np.float32) if rewards is None else np.asarray(rewards, np.float32).reshape(n)
-            prompt = new_prompt.cpu().numpy()
-            previous = ctx.prompts[rows, np.maximum(ctx.lengths - 1, 0)]
-            prompt[going] = self.high_level.decrement(previous[going], received[going])
-            new_prompt = th.as_tensor(prompt)
-        full = ctx.lengths == self.context_len
-        # A full window drops its oldest timestep.
-        for arr in (ctx.states, ctx.prompts, ctx.actions, ctx.timesteps):
-            arr[full] = np.roll(arr[full], -1, axis=1)
-        pos = np.minimum(ctx.lengths, self.context_len - 1)
-        ctx.states[rows, pos] = new_state.cpu().numpy()
-        ctx.prompts[rows, pos] = new_prompt.cpu().numpy()
-        ctx.actions[rows, pos] = 0.0
-        ctx.timesteps[rows, pos] = ctx.steps
-        with th.no_grad():
-            to = lambda x: th.as_tensor(x, device=self.device)  # noqa: E731
-            # Right padding past `pos` cannot reach the token at `pos` through causal attention.
-            out = self.transformer(to(ctx.prompts), to(ctx.states), to(ctx.actions), to(ctx.timesteps))
-            scaled = out[th.as_tensor(rows), th.as_tensor(pos)].cpu().numpy()
-        ctx.actions[rows, pos] = scaled
-        lengths = np.minimum(ctx.lengths + 1, self.context_len)
-        ctx = ctx._replace(lengths=lengths, steps=ctx.steps + 1)
-        actions = self.unscale_action(scaled)
-        actions = actions.reshape((-1, *self.action_space.shape))
+            reset = self._per_env(episode_start, n, "episode_start", bool)
+            lengths[reset] = 0
+            steps[reset] = 0
+        if self.training or self.transformer.training:  # set_training_mode walks every module: ~0.2 ms
+            self.set_training_mode(False)
+        p, s = self.high_level.prompt_dim, self.state_dim
+        with th.inference_mode():
+            new_state = self.obs_to_state(obs)
+            new_prompt = self.observation_prompt(obs, new_state)
+            going = lengths > 0
+            if getattr(self.high_level, "uses_rewards", False) and going.any():
+                # A return-to-go continues from the env's previous prompt, less the reward received since.
+                received = np.zeros(n) if rewards is None else self._per_env(rewards, n, "rewards", np.float32)
+                previous = ctx.window[np.arange(n), np.maximum(lengths - 1, 0), :p]
+                decremented = self.high_level.decrement(previous, th.as_tensor(received, device=self.device))
+                new_prompt = th.where(th.as_tensor(going, device=self.device)[:, None], decremented, new_prompt)
+            item = th.cat([new_prompt, new_state, new_state.new_zeros(n, self.action_dim)], dim=-1)
+            window, timesteps, positions = self._advance(ctx, item, lengths, steps)
+            scaled = self.transformer.predict_last(
+                window[..., :p], window[..., p : p + s], window[..., p + s :], timesteps, positions
+            )
+            # The window is this call's own tensor, so writing the action in place leaves the caller's state alone.
+            window[np.arange(n), positions, p + s :] = scaled
+            scaled = scaled.cpu().numpy()
+        new_ctx = TransformerContext(self.context_owner, window, timesteps, np.minimum(lengths + 1, self.context_len),
+                                     steps + 1)  # fmt: skip
+        actions = self.unscale_action(scaled).reshape((-1, *self.action_space.shape))
         if not vectorized:
             actions = actions.squeeze(axis=0)
-        return actions, ctx
+        return actions, new_ctx

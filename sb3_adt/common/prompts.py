@@ -92,14 +92,16 @@ class ReturnToGoPrompt(HighLevelPolicy):
         """The first prompt of an episode, ``target_return * scale``."""
         return (self.target_return * self.scale).to(states.dtype).expand(*states.shape[:-1], 1).clone()
 
-    def decrement(self, previous: np.ndarray, rewards: np.ndarray) -> np.ndarray:
+    def decrement(self, previous: th.Tensor | np.ndarray, rewards: th.Tensor | np.ndarray) -> th.Tensor:
         """
-        The next prompt, ``previous - rewards * scale``.
+        The next prompt, ``previous - rewards * scale``, on the device of ``previous``.
 
         :param previous: the previous prompts, (n, 1)
         :param rewards: the rewards received since, (n,)
         """
-        return (previous - self.scale * np.asarray(rewards, dtype=np.float32).reshape(-1, 1)).astype(np.float32)
+        previous = th.as_tensor(previous, dtype=th.float32)
+        rewards = th.as_tensor(rewards, dtype=th.float32, device=previous.device)
+        return previous - self.scale * rewards.reshape(-1, 1)
 
 
 class SubgoalPrompt(HighLevelPolicy):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch as th
 import torch.nn.functional as F
 from torch import nn
@@ -26,6 +27,25 @@ class CausalSelfAttention(nn.Module):
         )
         return self.resid_dropout(self.proj(y.transpose(1, 2).reshape(b, t, d)))
 
+    def forward_query(self, x: th.Tensor, index: th.Tensor | None = None) -> th.Tensor:
+        """
+        Inference: the attention output of one query token per row, over that token and all the earlier ones.
+
+        :param x: (B, T, d), already layer-normalized
+        :param index: per row, the query token (B,) long; None: the last token of every row
+        :return: (B, 1, d)
+        """
+        b, t, d = x.shape
+        heads = (self.n_heads, d // self.n_heads)
+        # Keys and values for every token, the query for one: the same rows of the same weights as in forward.
+        k, v = F.linear(x, self.qkv.weight[d:], self.qkv.bias[d:]).view(b, t, 2, *heads).permute(2, 0, 3, 1, 4)
+        rows = x[:, -1:] if index is None else x[th.arange(b, device=x.device), index].unsqueeze(1)
+        q = F.linear(rows, self.qkv.weight[:d], self.qkv.bias[:d]).view(b, 1, *heads).transpose(1, 2)
+        # One query sees every key (no causal mask, which would align it with the first key), or those up to index.
+        mask = None if index is None else (th.arange(t, device=x.device) <= index[:, None])[:, None, None]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        return self.proj(y.transpose(1, 2).reshape(b, 1, d))
+
 
 class Block(nn.Module):
     """Pre-LayerNorm transformer block."""
@@ -42,6 +62,18 @@ class Block(nn.Module):
     def forward(self, x: th.Tensor) -> th.Tensor:
         x = x + self.attn(self.ln1(x))
         return x + self.mlp(self.ln2(x))
+
+    def forward_query(self, x: th.Tensor, index: th.Tensor | None = None) -> th.Tensor:
+        """
+        Inference: the block's output at one token per row (see :meth:`CausalSelfAttention.forward_query`).
+
+        :param x: (B, T, d)
+        :param index: per row, the query token (B,) long; None: the last token of every row
+        :return: (B, 1, d)
+        """
+        rows = x[:, -1:] if index is None else x[th.arange(len(x), device=x.device), index].unsqueeze(1)
+        rows = rows + self.attn.forward_query(self.ln1(x), index)
+        return rows + self.mlp(self.ln2(rows))
 
 
 class CausalTransformer(nn.Module):
@@ -104,13 +136,11 @@ class CausalTransformer(nn.Module):
             if isinstance(module, nn.Linear) and module.bias is not None:
                 nn.init.zeros_(module.bias)
 
-    def forward(self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor) -> th.Tensor:
+    def embed(self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor) -> th.Tensor:
         """
-        :param prompts: (B, T, prompt_dim)
-        :param states: (B, T, state_dim)
-        :param actions: (B, T, action_dim); a_t is never seen by the prediction of a_t
-        :param timesteps: (B, T) long
-        :return: predicted actions in [-1, 1], (B, T, action_dim)
+        The interleaved token sequence, before dropout.
+
+        :return: (B, T * tokens_per_step, d)
         """
         b, t = states.shape[:2]
         time = self.embed_timestep(timesteps.clamp(0, self.max_timestep - 1))
@@ -120,7 +150,49 @@ class CausalTransformer(nn.Module):
             tokens = [self.embed_prompt(prompts) + time, self.embed_state(states) + time]
         tokens.append(self.embed_action(actions) + time)
         # Interleave per timestep: (B, T, n, d) -> (B, T * n, d).
-        x = th.stack(tokens, dim=2).reshape(b, t * self.tokens_per_step, -1)
-        x = self.ln_f(self.blocks(self.drop(x)))
+        return th.stack(tokens, dim=2).reshape(b, t * self.tokens_per_step, -1)
+
+    def forward(self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor) -> th.Tensor:
+        """
+        :param prompts: (B, T, prompt_dim)
+        :param states: (B, T, state_dim)
+        :param actions: (B, T, action_dim); a_t is never seen by the prediction of a_t
+        :param timesteps: (B, T) long
+        :return: predicted actions in [-1, 1], (B, T, action_dim)
+        """
+        x = self.ln_f(self.blocks(self.drop(self.embed(prompts, states, actions, timesteps))))
         state_tokens = x[:, self.tokens_per_step - 2 :: self.tokens_per_step]
         return th.tanh(self.action_head(state_tokens))
+
+    def predict_last(
+        self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor, positions: np.ndarray
+    ) -> th.Tensor:
+        """
+        Inference fast path: the action of row ``i`` at window position ``positions[i]``, the same action as
+        ``forward(prompts, states, actions, timesteps)[i, positions[i]]`` in eval mode (up to float rounding).
+
+        It computes less: the tokens after the newest state token (the action token of that step, and the right
+        padding of the rows) cannot reach it through causal attention, so the window is cut there; the last block
+        computes keys and values for every token but its query, attention output and MLP for the state token at
+        ``positions`` only. Call it in eval mode under ``th.inference_mode()`` (or ``th.no_grad()``).
+
+        :param prompts: (B, T, prompt_dim)
+        :param states: (B, T, state_dim)
+        :param actions: (B, T, action_dim)
+        :param timesteps: (B, T) long
+        :param positions: (B,) host integers in ``[0, T)``; on the host so that cutting the window needs no device sync
+        :return: predicted actions in [-1, 1], (B, action_dim)
+        """
+        if self.training:
+            raise RuntimeError("predict_last is the inference path: call .eval() first (dropout is not applied).")
+        n = self.tokens_per_step
+        positions = np.asarray(positions)
+        t = int(positions.max()) + 1
+        x = self.embed(prompts[:, :t], states[:, :t], actions[:, :t], timesteps[:, :t])[:, : n * t - 1]
+        *blocks, last = self.blocks
+        for block in blocks:
+            x = block(x)
+        # Rows whose newest state token is the last token need no mask; the others attend up to their own.
+        index = None if (positions == t - 1).all() else th.as_tensor(n * positions + n - 2, device=x.device)
+        x = last.forward_query(x, index)
+        return th.tanh(self.action_head(self.ln_f(x[:, 0])))

@@ -225,17 +225,20 @@ class HierarchicalTransformerPolicy(BasePolicy):
     def initial_context(self, n_envs: int) -> TransformerContext:
         """The empty context of ``n_envs`` envs, the state that ``predict`` starts from when given ``state=None``."""
         k, width = self.context_len, self.high_level.prompt_dim + self.state_dim + self.action_dim
+        device = self.device
         return TransformerContext(
             self.context_owner,
-            th.zeros((n_envs, k, width), device=self.device),
-            th.zeros((n_envs, k), dtype=th.long, device=self.device),
+            th.zeros((n_envs, k, width), device=device),
+            th.zeros((n_envs, k), dtype=th.long, device=device),
             lengths=np.zeros(n_envs, dtype=np.int64),
             steps=np.zeros(n_envs, dtype=np.int64),
         )
 
-    def _observation_batch(self, observation: np.ndarray | dict[str, np.ndarray]) -> tuple[PyTorchObs, int, bool]:
+    def _observation_batch(
+        self, observation: np.ndarray | dict[str, np.ndarray], device: th.device
+    ) -> tuple[PyTorchObs, int, bool]:
         """
-        The observations as float tensors on the device with a batch dimension, after checking them against the
+        The observations as float tensors on ``device`` with a batch dimension, after checking them against the
         observation space (whose errors say what was expected); also the number of envs and whether a batch came.
         """
         space = self.observation_space
@@ -259,14 +262,14 @@ class HierarchicalTransformerPolicy(BasePolicy):
                     "hold one observation, or a batch of the same n_envs."
                 )
             n = next(iter(batched.values()))
-            obs = {key: th.as_tensor(array, device=self.device).reshape(n or 1, *space[key].shape)
+            obs = {key: th.as_tensor(array, device=device).reshape(n or 1, *space[key].shape)
                    for key, array in arrays.items()}  # fmt: skip
         else:
             if isinstance(observation, dict):
                 raise ValueError(f"predict() got a dict observation, but the observation space is {space}.")
             array = np.asarray(observation, dtype=np.float32)
             n = self._batch_dims(array, space, "the observation")
-            obs = th.as_tensor(array, device=self.device).reshape(n or 1, *space.shape)
+            obs = th.as_tensor(array, device=device).reshape(n or 1, *space.shape)
         return obs, n or 1, n is not None
 
     @staticmethod
@@ -282,7 +285,7 @@ class HierarchicalTransformerPolicy(BasePolicy):
             f"observation of shape {space.shape} or a batch of shape (n_envs, {dims})."
         )
 
-    def _check_context(self, state: Any, n_envs: int) -> TransformerContext:
+    def _check_context(self, state: Any, n_envs: int, device: th.device) -> TransformerContext:
         """``state`` as a context of this policy for ``n_envs`` envs (a new one for None), or an error that says why."""
         if state is None:
             return self.initial_context(n_envs)
@@ -297,8 +300,8 @@ class HierarchicalTransformerPolicy(BasePolicy):
             raise ValueError(
                 f"The state holds the context of {state.n_envs} envs but {n_envs} observations came: {fix}"
             )
-        if state.window.device != self.device:  # the policy was moved since
-            state = TransformerContext(owner, state.window.to(self.device), state.window_timesteps.to(self.device),
+        if state.window.device != device:  # the policy was moved since
+            state = TransformerContext(owner, state.window.to(device), state.window_timesteps.to(device),
                                        state.lengths.copy(), state.steps.copy())  # fmt: skip
         return state
 
@@ -319,10 +322,10 @@ class HierarchicalTransformerPolicy(BasePolicy):
         :param steps: per env, the episode's timestep of ``item``
         :return: the window, its timesteps, and the position of ``item`` per env
         """
-        k, n = self.context_len, len(lengths)
+        k, n, device = self.context_len, len(lengths), ctx.window.device
         full = lengths == k
         positions = np.minimum(lengths, k - 1)
-        timestep = th.as_tensor(steps, device=self.device)[:, None]
+        timestep = th.as_tensor(steps, device=device)[:, None]
         if full.all():
             # The usual case past the first K steps: every window drops its oldest timestep.
             window = th.cat([ctx.window[:, 1:], item[:, None]], dim=1)
@@ -331,8 +334,8 @@ class HierarchicalTransformerPolicy(BasePolicy):
         slots = np.arange(k)
         index = np.where(slots > positions[:, None], k + 1, slots + full[:, None])
         index[np.arange(n), positions] = k
-        index = th.as_tensor(index, device=self.device)
-        rows = th.arange(n, device=self.device)[:, None]
+        index = th.as_tensor(index, device=device)
+        rows = th.arange(n, device=device)[:, None]
         window = th.cat([ctx.window, item[:, None], th.zeros_like(item)[:, None]], dim=1)[rows, index]
         times = th.cat([ctx.window_timesteps, timestep, th.zeros_like(timestep)], dim=1)[rows, index]
         return window, times, positions
@@ -365,8 +368,9 @@ class HierarchicalTransformerPolicy(BasePolicy):
             raise ValueError(
                 "You passed the (observation, info) tuple from env.reset() to predict(); pass only the observation."
             )
-        obs, n, vectorized = self._observation_batch(observation)
-        ctx = self._check_context(state, n)
+        device = self.device  # a walk over the parameters: once per call
+        obs, n, vectorized = self._observation_batch(observation, device)
+        ctx = self._check_context(state, n, device)
         lengths, steps = ctx.lengths.copy(), ctx.steps.copy()
         if episode_start is not None:
             reset = self._per_env(episode_start, n, "episode_start", bool)
@@ -383,8 +387,8 @@ class HierarchicalTransformerPolicy(BasePolicy):
                 # A return-to-go continues from the env's previous prompt, less the reward received since.
                 received = np.zeros(n) if rewards is None else self._per_env(rewards, n, "rewards", np.float32)
                 previous = ctx.window[np.arange(n), np.maximum(lengths - 1, 0), :p]
-                decremented = self.high_level.decrement(previous, th.as_tensor(received, device=self.device))
-                new_prompt = th.where(th.as_tensor(going, device=self.device)[:, None], decremented, new_prompt)
+                decremented = self.high_level.decrement(previous, th.as_tensor(received, device=device))
+                new_prompt = th.where(th.as_tensor(going, device=device)[:, None], decremented, new_prompt)
             item = th.cat([new_prompt, new_state, new_state.new_zeros(n, self.action_dim)], dim=-1)
             window, timesteps, positions = self._advance(ctx, item, lengths, steps)
             scaled = self.transformer.predict_last(

@@ -29,3 +29,22 @@ def test_bad_tokenization_is_refused():
         CausalTransformer(3, 1, 2, tokens_per_step=4)
     with pytest.raises(ValueError, match="needs a prompt"):
         CausalTransformer(3, 0, 2, tokens_per_step=3)
+
+
+@pytest.mark.parametrize("tokens_per_step", [2, 3])
+def test_state_token_queries_equal_the_full_causal_pass(tokens_per_step):
+    """The last block computes only the state tokens' outputs; they must equal those of the full causal pass."""
+    th.manual_seed(1)
+    model = CausalTransformer(state_dim=3, prompt_dim=1, action_dim=2, d_model=32, n_layers=3, n_heads=2,
+                              context_len=5, max_timestep=50, dropout=0.0, tokens_per_step=tokens_per_step)  # fmt: skip
+    prompts, states, actions = th.randn(3, 5, 1), th.randn(3, 5, 3), th.rand(3, 5, 2) * 2 - 1
+    timesteps = th.arange(5).repeat(3, 1)
+    x = model.embed(prompts, states, actions, timesteps)
+    for block in model.blocks:
+        x = block(x)
+    full = th.tanh(model.action_head(model.ln_f(x)))[:, tokens_per_step - 2 :: tokens_per_step]
+    out = model(prompts, states, actions, timesteps)
+    th.testing.assert_close(out, full)
+    # Gradients reach every weight of the last block through the state tokens alone.
+    out.sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.blocks[-1].parameters())

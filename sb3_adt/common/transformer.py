@@ -19,33 +19,35 @@ class CausalSelfAttention(nn.Module):
         self.attn_dropout = dropout
         self.resid_dropout = nn.Dropout(dropout)
 
-    def forward(self, x: th.Tensor) -> th.Tensor:
-        b, t, d = x.shape
-        q, k, v = self.qkv(x).view(b, t, 3, self.n_heads, d // self.n_heads).permute(2, 0, 3, 1, 4)
-        # SDPA with is_causal is several times faster on CPU than nn.TransformerEncoder at these shapes.
-        y = F.scaled_dot_product_attention(
-            q, k, v, is_causal=True, dropout_p=self.attn_dropout if self.training else 0.0
-        )
-        return self.resid_dropout(self.proj(y.transpose(1, 2).reshape(b, t, d)))
-
-    def forward_query(self, x: th.Tensor, index: th.Tensor | None = None) -> th.Tensor:
+    def forward(self, x: th.Tensor, query_pos: th.Tensor | None = None) -> th.Tensor:
         """
-        Inference: the attention output of one query token per row, over that token and all the earlier ones.
-
         :param x: (B, T, d), already layer-normalized
-        :param index: per row, the query token (B,) long; None: the last token of every row
-        :return: (B, 1, d)
+        :param query_pos: token positions whose outputs are needed, (Q,) or (B, Q) long; None: every token. Each
+            attends to itself and the tokens before it, as in the full causal pass.
+        :return: (B, T, d), or (B, Q, d) with ``query_pos``
         """
         b, t, d = x.shape
         heads = (self.n_heads, d // self.n_heads)
-        # Keys and values for every token, the query for one: the same rows of the same weights as in forward.
-        k, v = F.linear(x, self.qkv.weight[d:], self.qkv.bias[d:]).view(b, t, 2, *heads).permute(2, 0, 3, 1, 4)
-        rows = x[:, -1:] if index is None else x[th.arange(b, device=x.device), index].unsqueeze(1)
-        q = F.linear(rows, self.qkv.weight[:d], self.qkv.bias[:d]).view(b, 1, *heads).transpose(1, 2)
-        # One query sees every key (no causal mask, which would align it with the first key), or those up to index.
-        mask = None if index is None else (th.arange(t, device=x.device) <= index[:, None])[:, None, None]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        return self.proj(y.transpose(1, 2).reshape(b, 1, d))
+        dropout_p = self.attn_dropout if self.training else 0.0
+        if query_pos is None:
+            q, k, v = self.qkv(x).view(b, t, 3, *heads).permute(2, 0, 3, 1, 4)
+            # SDPA with is_causal is several times faster on CPU than nn.TransformerEncoder at these shapes.
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=dropout_p)
+        else:
+            # Keys and values of every token, queries of the selected ones: the same rows of the same weights.
+            k, v = F.linear(x, self.qkv.weight[d:], self.qkv.bias[d:]).view(b, t, 2, *heads).permute(2, 0, 3, 1, 4)
+            rows = gather_tokens(x, query_pos)
+            q = F.linear(rows, self.qkv.weight[:d], self.qkv.bias[:d]).view(b, -1, *heads).transpose(1, 2)
+            mask = th.arange(t, device=x.device) <= query_pos[..., None]
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask.unsqueeze(-3), dropout_p=dropout_p)
+        return self.resid_dropout(self.proj(y.transpose(1, 2).reshape(b, -1, d)))
+
+
+def gather_tokens(x: th.Tensor, pos: th.Tensor) -> th.Tensor:
+    """The tokens of ``x`` (B, T, d) at positions ``pos`` (Q,) or (B, Q): (B, Q, d)."""
+    if pos.dim() == 1:
+        return x[:, pos]
+    return x.gather(1, pos[..., None].expand(-1, -1, x.shape[-1]))
 
 
 class Block(nn.Module):
@@ -60,20 +62,14 @@ class Block(nn.Module):
             nn.Linear(d_model, 4 * d_model), nn.GELU(), nn.Linear(4 * d_model, d_model), nn.Dropout(dropout)
         )
 
-    def forward(self, x: th.Tensor) -> th.Tensor:
-        x = x + self.attn(self.ln1(x))
-        return x + self.mlp(self.ln2(x))
-
-    def forward_query(self, x: th.Tensor, index: th.Tensor | None = None) -> th.Tensor:
+    def forward(self, x: th.Tensor, query_pos: th.Tensor | None = None) -> th.Tensor:
         """
-        Inference: the block's output at one token per row (see :meth:`CausalSelfAttention.forward_query`).
-
         :param x: (B, T, d)
-        :param index: per row, the query token (B,) long; None: the last token of every row
-        :return: (B, 1, d)
+        :param query_pos: token positions whose outputs are needed (see :class:`CausalSelfAttention`)
+        :return: (B, T, d), or (B, Q, d) with ``query_pos``
         """
-        rows = x[:, -1:] if index is None else x[th.arange(len(x), device=x.device), index].unsqueeze(1)
-        rows = rows + self.attn.forward_query(self.ln1(x), index)
+        rows = x if query_pos is None else gather_tokens(x, query_pos)
+        rows = rows + self.attn(self.ln1(x), query_pos)
         return rows + self.mlp(self.ln2(rows))
 
 
@@ -175,9 +171,15 @@ class CausalTransformer(nn.Module):
         :param timesteps: (B, T) long
         :return: predicted actions in [-1, 1], (B, T, action_dim)
         """
-        x = self.ln_f(self.blocks(self.drop(self.embed(prompts, states, actions, timesteps))))
-        state_tokens = x[:, self.tokens_per_step - 2 :: self.tokens_per_step]
-        return th.tanh(self.action_head(state_tokens))
+        n = self.tokens_per_step
+        x = self.drop(self.embed(prompts, states, actions, timesteps))
+        *blocks, last = self.blocks
+        for block in blocks:
+            x = block(x)
+        # Actions are read from the state tokens only, so the last block computes its queries, attention and MLP
+        # for those (keys and values for every token): about 14% fewer multiply-adds, the same outputs.
+        state_pos = th.arange(n - 2, x.shape[1], n, device=x.device)
+        return th.tanh(self.action_head(self.ln_f(last(x, state_pos))))
 
     def predict_last(
         self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor, positions: np.ndarray
@@ -189,7 +191,8 @@ class CausalTransformer(nn.Module):
         It computes less: the tokens after the newest state token (the action token of that step, and the right
         padding of the rows) cannot reach it through causal attention, so the window is cut there; the last block
         computes keys and values for every token but its query, attention output and MLP for the state token at
-        ``positions`` only. Call it in eval mode under ``th.inference_mode()`` (or ``th.no_grad()``).
+        ``positions`` only (as :meth:`forward` does for all the state tokens). Call it in eval mode under
+        ``th.inference_mode()`` (or ``th.no_grad()``).
 
         :param prompts: (B, T, prompt_dim)
         :param states: (B, T, state_dim)
@@ -207,7 +210,5 @@ class CausalTransformer(nn.Module):
         *blocks, last = self.blocks
         for block in blocks:
             x = block(x)
-        # Rows whose newest state token is the last token need no mask; the others attend up to their own.
-        index = None if (positions == t - 1).all() else th.as_tensor(n * positions + n - 2, device=x.device)
-        x = last.forward_query(x, index)
-        return th.tanh(self.action_head(self.ln_f(x[:, 0])))
+        query = th.as_tensor(n * positions + n - 2, device=x.device)[:, None]
+        return th.tanh(self.action_head(self.ln_f(last(x, query)[:, 0])))

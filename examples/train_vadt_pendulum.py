@@ -13,8 +13,17 @@ from sb3_adt import VADT  # noqa: E402
 from sb3_adt.datasets import make_pendulum_dataset  # noqa: E402
 
 dataset = make_pendulum_dataset("example/pendulum-mixed-v0", n_episodes=50, seed=0)
-model = VADT("TransformerPolicy", dataset=dataset, context_len=10, batch_size=64, warmup_steps=100,
-             learning_rate=3e-4, critic_steps=3000, reward_scale=0.1, policy_kwargs=dict(d_model=64, n_layers=2))
+model = VADT(
+    "TransformerPolicy",
+    dataset=dataset,
+    context_len=10,
+    batch_size=64,
+    warmup_steps=100,
+    learning_rate=3e-4,
+    critic_steps=3000,
+    reward_scale=0.1,
+    policy_kwargs=dict(d_model=64, n_layers=2),
+)
 model.learn(total_timesteps=1500, progress_bar=True)
 
 env = make_vec_env("Pendulum-v1", n_envs=4, seed=7)

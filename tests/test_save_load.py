@@ -244,6 +244,15 @@ def test_model_info_shows_the_seed_the_dataset_and_the_versions(reference, tmp_p
     assert "--critic-steps" in capsys.readouterr().out
 
 
+def test_metadata_names_the_dataset_trained_on_last(saved, minari_root, tmp_path):
+    from sb3_adt.datasets.pendulum import make_pendulum_dataset
+
+    make_pendulum_dataset("test/pendulum-more-v0", n_episodes=3, seed=5)
+    model = VADT.load(saved, dataset="test/pendulum-more-v0")
+    model.save(tmp_path / "more.zip")
+    assert model_info(tmp_path / "more.zip")["dataset_id"] == "test/pendulum-more-v0"
+
+
 # ---- load errors -----------------------------------------------------------------------------------------------
 
 

@@ -283,7 +283,7 @@ class OfflineAlgorithm(BaseAlgorithm):
                 f"Dataset '{data.dataset_id}' spaces ({data.observation_space}, {data.action_space}) do not match "
                 f"the model's ({self.observation_space}, {self.action_space})."
             )
-        self.data, self._segment_sampler = data, None
+        self.data, self._segment_sampler, self.dataset_id = data, None, data.dataset_id
 
     # ---- saving and loading ---------------------------------------------------------------------------------
 

@@ -4,7 +4,7 @@ import torch as th
 
 from sb3_adt.common.losses import awr_weights, weighted_regression
 from sb3_adt.common.samplers import TransitionSampler
-from sb3_adt.critics.iql import IQLCritic, expectile_loss
+from sb3_adt.critics.iql import EnsembleMLP, IQLCritic, expectile_loss, mlp
 
 
 def test_expectile_loss():
@@ -103,3 +103,18 @@ def test_ensemble_draws_the_initialization_of_separate_mlps():
         for j, linear in enumerate(linears):
             th.testing.assert_close(ensemble.weights[j][i], linear.weight.T, rtol=0, atol=0)
             th.testing.assert_close(ensemble.biases[j][i, 0], linear.bias, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_ensemble_loads_the_state_of_separate_mlps(layer_norm):
+    """Zips saved before the twin Q became one ensemble hold two separate MLPs; they must still load, exactly."""
+    th.manual_seed(3)
+    members = [mlp(5, 1, [8, 8], layer_norm=layer_norm) for _ in range(2)]
+    for net in members:  # non-default LayerNorm parameters, so that their conversion is checked too
+        for p in net.parameters():
+            p.data.normal_()
+    old_state = {f"{i}.{key}": value for i, net in enumerate(members) for key, value in net.state_dict().items()}
+    ensemble = EnsembleMLP(2, 5, 1, [8, 8], layer_norm=layer_norm)
+    ensemble.load_state_dict(old_state)
+    x = th.randn(7, 5)
+    th.testing.assert_close(ensemble(x), th.stack([net(x) for net in members]))

@@ -68,6 +68,23 @@ class EnsembleMLP(nn.Module):
             self.norm_weights = nn.ParameterList([nn.Parameter(th.ones(n_members, 1, d)) for d in net_arch])
             self.norm_biases = nn.ParameterList([nn.Parameter(th.zeros(n_members, 1, d)) for d in net_arch])
 
+    def _load_from_state_dict(self, state_dict: dict, prefix: str, *args, **kwargs) -> None:
+        # Models saved before the ensemble (sb3_adt <= 0.1.0 zips) hold one nn.Sequential `mlp` per member
+        # (keys `<i>.<layer>.weight`): stack them into this layout so that those zips still load.
+        stride = 3 if self.layer_norm else 2
+        if f"{prefix}0.0.weight" in state_dict:
+            for j in range(len(self.weights)):
+                members = range(self.n_members)
+                weights = [state_dict.pop(f"{prefix}{i}.{stride * j}.weight").T for i in members]
+                biases = [state_dict.pop(f"{prefix}{i}.{stride * j}.bias")[None] for i in members]
+                state_dict[f"{prefix}weights.{j}"] = th.stack(weights)
+                state_dict[f"{prefix}biases.{j}"] = th.stack(biases)
+                if self.layer_norm and j < len(self.weights) - 1:
+                    for name, key in (("norm_weights", "weight"), ("norm_biases", "bias")):
+                        norms = [state_dict.pop(f"{prefix}{i}.{stride * j + 1}.{key}")[None] for i in members]
+                        state_dict[f"{prefix}{name}.{j}"] = th.stack(norms)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     def forward(self, x: th.Tensor) -> th.Tensor:
         """Outputs of every member for inputs ``x`` of shape (..., input_dim): (n_members, ..., output_dim)."""
         lead = x.shape[:-1]

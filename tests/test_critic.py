@@ -118,3 +118,28 @@ def test_ensemble_loads_the_state_of_separate_mlps(layer_norm):
     ensemble.load_state_dict(old_state)
     x = th.randn(7, 5)
     th.testing.assert_close(ensemble(x), th.stack([net(x) for net in members]))
+
+
+def test_twin_q_optimizer_state_of_separate_mlps_is_upgraded():
+    """An Adam state saved per member MLP continues, stacked, exactly as it would have on the separate MLPs."""
+    th.manual_seed(4)
+    critic = IQLCritic(state_dim=3, action_dim=2, net_arch=[8, 8])
+    members = [mlp(5, 1, [8, 8]) for _ in range(2)]
+    old_optimizer = th.optim.Adam([p for net in members for p in net.parameters()], lr=1e-2)
+    x, y = th.randn(16, 5), th.randn(16)
+
+    def old_step():
+        old_optimizer.zero_grad()
+        sum((net(x).squeeze(-1) - y).pow(2).mean() for net in members).backward()
+        old_optimizer.step()
+
+    old_step()
+    critic.q_nets.load_state_dict({f"{i}.{k}": v for i, net in enumerate(members) for k, v in net.state_dict().items()})
+    critic.q_optimizer.load_state_dict(critic.upgrade_q_optimizer_state(old_optimizer.state_dict()))
+    critic.q_optimizer.zero_grad()
+    (critic.q_nets(x).squeeze(-1) - y).pow(2).mean(-1).sum().backward()
+    critic.q_optimizer.step()
+    old_step()
+    th.testing.assert_close(critic.q_nets(x), th.stack([net(x) for net in members]))
+    # A current state passes through unchanged.
+    assert critic.upgrade_q_optimizer_state(critic.q_optimizer.state_dict()) == critic.q_optimizer.state_dict()

@@ -151,6 +151,27 @@ class IQLCritic(nn.Module):
         self.q_optimizer = make_optimizer(th.optim.Adam, self.q_nets.parameters(), lr=learning_rate)
         self.v_optimizer = make_optimizer(th.optim.Adam, self.v_net.parameters(), lr=learning_rate)
 
+    def upgrade_q_optimizer_state(self, state: dict) -> dict:
+        """
+        The twin-Q Adam state of a zip saved before the ensemble (sb3_adt <= 0.1.0: per member and layer, a weight
+        (out, in) and a bias), stacked into the ensemble's parameters; a current state is returned as it is.
+        """
+        n_members, n_layers = self.q_nets.n_members, len(self.q_nets.weights)
+        (group,) = state["param_groups"]
+        if len(group["params"]) != 2 * n_layers * n_members:
+            return state
+        old = [state["state"].get(i) for i in group["params"]]
+        new_state = {}
+        for j in range(n_layers):
+            for new_index, offset, shape in ((j, 0, lambda t: t.T), (n_layers + j, 1, lambda t: t[None])):
+                per_member = [old[m * 2 * n_layers + 2 * j + offset] for m in range(n_members)]
+                if all(s is not None for s in per_member):
+                    new_state[new_index] = {
+                        key: value.clone() if key == "step" else th.stack([shape(s[key]) for s in per_member])
+                        for key, value in per_member[0].items()
+                    }
+        return {"state": new_state, "param_groups": [{**group, "params": list(range(2 * n_layers))}]}
+
     def value(self, states: th.Tensor) -> th.Tensor:
         """V(s), shape (...,)."""
         return self.v_net(states).squeeze(-1)

@@ -124,6 +124,16 @@ class VADT(OfflineAlgorithm):
     def _critic_optimizer_names(self) -> list[str]:
         return ["policy.critic.q_optimizer", "policy.critic.v_optimizer"]
 
+    def set_parameters(
+        self, load_path_or_dict: str | dict[str, Any], exact_match: bool = True, device: th.device | str = "auto"
+    ) -> None:
+        params = load_path_or_dict
+        if isinstance(params, dict) and "policy.critic.q_optimizer" in params:
+            # Zips of sb3_adt <= 0.1.0 hold the twin Q's optimizer state per member.
+            upgraded = self.policy.critic.upgrade_q_optimizer_state(params["policy.critic.q_optimizer"])
+            params = {**params, "policy.critic.q_optimizer": upgraded}
+        super().set_parameters(params, exact_match=exact_match, device=device)
+
     def _critic_update(self, sampler: TransitionSampler) -> dict[str, float]:
         return self.policy.critic.train_step(sampler.sample(self.critic_batch_size))
 

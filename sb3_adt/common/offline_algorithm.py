@@ -107,9 +107,13 @@ class OfflineAlgorithm(BaseAlgorithm):
     :param context_len: K, timesteps per segment
     :param warmup_steps: linear learning-rate warm-up of the transformer
     :param max_grad_norm: gradient clipping of the transformer
-    :param bf16: run the transformer's training forward pass under bfloat16 autocast: ``True``, ``False``, or
-        ``"auto"`` (on where :func:`bf16_is_fast`: CUDA devices with bf16, CPUs with AMX or AVX-512 BF16). The
-        weights, the optimizer and the loss stay fp32 (1.5x faster on a CPU with AMX, slower on CPUs without).
+    :param bf16: run the forward passes of every training step under bfloat16 autocast, those of the critic
+        pretraining (``_critic_update``) and of the transformer (or MLP actor): ``True``, ``False``, or ``"auto"``
+        (on where :func:`bf16_is_fast`: CUDA devices with bf16, CPUs with AMX or AVX-512 BF16). The weights, the
+        optimizers, the critics' output layers, their targets and every loss stay fp32; relabeling the dataset
+        (prompts, advantages, weights) runs in fp32 (even inside a caller's autocast region) and ``predict``
+        ignores ``bf16``. On a CPU with AMX the transformer
+        step is about 1.5x faster, the IQL critic step about 1.25x; on CPUs without native bf16 both are slower.
         ``tests/test_speed.py`` checks that V-ADT learns as well with it as without.
     :param critic_steps: gradient steps of the critic pretraining
     :param critic_batch_size: critic minibatch size (transitions)
@@ -431,7 +435,10 @@ class OfflineAlgorithm(BaseAlgorithm):
     def _make_segment_sampler(self) -> SegmentSampler:
         data = self._require_data()
         states, _, actions = self._dataset_tensors()
-        with th.no_grad():
+        # fp32 whatever ``bf16`` says, even inside a caller's autocast region: the weights exp(beta * (Q - V))
+        # come from a small difference of two large values, which bf16's 8-bit mantissa would quantize (near 50
+        # to multiples of 0.25: Q - V off by up to 0.25, the weight by up to a factor exp(beta / 4)).
+        with th.no_grad(), th.autocast(device_type=self.device.type, enabled=False):
             prompts, weights = [], []
             # Chunks bound the memory of relabeling a large dataset.
             for i in range(0, len(states), 65536):
@@ -483,7 +490,10 @@ class OfflineAlgorithm(BaseAlgorithm):
 
     @property
     def bf16_enabled(self) -> bool:
-        """Whether the transformer trains under bfloat16 autocast on this model's device (``bf16`` resolved)."""
+        """
+        Whether the critic and the transformer train under bfloat16 autocast on this model's device (``bf16``
+        resolved).
+        """
         return bf16_is_fast(self.device) if self.bf16 == "auto" else bool(self.bf16)
 
     def train_step(self) -> dict[str, th.Tensor | float]:

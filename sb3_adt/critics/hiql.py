@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import functools
 
 import torch as th
 from torch import nn
@@ -10,7 +11,7 @@ from torch import nn
 from sb3_adt.common.losses import awr_weights
 from sb3_adt.common.optim import make_optimizer
 from sb3_adt.common.samplers import GoalBatch
-from sb3_adt.critics.iql import mlp, soft_update
+from sb3_adt.critics.iql import bf16_autocast, mlp, soft_update
 
 
 class GaussianSubgoalPolicy(nn.Module):
@@ -118,22 +119,30 @@ class HIQLCritic(nn.Module):
         """The high-level policy's k-step jump pi_h(s, g) (its mean), in the prompt space."""
         return self.high_level_policy(observations, goals)
 
-    def train_step(self, batch: GoalBatch) -> dict[str, th.Tensor]:
-        """One gradient step of the value, the target update, then one step of the high-level policy."""
+    def train_step(self, batch: GoalBatch, bf16: bool = False) -> dict[str, th.Tensor]:
+        """
+        One gradient step of the value, the target update, then one step of the high-level policy.
+
+        :param batch: goal-conditioned transitions with their k-step subgoals
+        :param bf16: run the forward passes under bfloat16 autocast. The weights, the optimizer states, the output
+            layers (:func:`~sb3_adt.critics.iql.fp32_output`), the targets, the AWR weights and the losses stay fp32.
+        """
+        autocast = functools.partial(bf16_autocast, batch.observations.device, bf16)
         n = len(batch.observations)
         goals2 = th.cat([batch.goals, batch.goals])
         with th.no_grad():
-            # s' and s through the target heads in one pass.
-            next_v, here_v = self._heads(
-                self.v_targets, th.cat([batch.next_observations, batch.observations]), goals2
-            ).split(n, dim=1)
+            with autocast():
+                # s' and s through the target heads in one pass.
+                both = self._heads(self.v_targets, th.cat([batch.next_observations, batch.observations]), goals2)
+            next_v, here_v = both.float().split(n, dim=1)
             target_v = here_v.mean(0)
             discount = self.gamma * batch.masks
             advantage = batch.rewards + discount * next_v.min(0).values - target_v
             targets = batch.rewards + discount * next_v
         # Both heads are weighted by the sign of the shared target advantage, not by their own error (HIQL).
         weight = th.where(advantage >= 0, self.expectile, 1.0 - self.expectile)
-        heads = self._heads(self.v_nets, batch.observations, batch.goals)
+        with autocast():
+            heads = self._heads(self.v_nets, batch.observations, batch.goals).float()
         # The sum over the two heads of their weighted mean squared errors.
         value_loss = (weight * (targets - heads).pow(2)).mean(-1).sum()
         self.value_optimizer.zero_grad(set_to_none=True)
@@ -142,12 +151,13 @@ class HIQLCritic(nn.Module):
         soft_update(self.v_nets, self.v_targets, self.polyak)
 
         with th.no_grad():
-            sub_v, here_v = self._heads(
-                self.v_nets, th.cat([batch.subgoal_observations, batch.observations]), goals2
-            ).split(n, dim=1)
+            with autocast():
+                both = self._heads(self.v_nets, th.cat([batch.subgoal_observations, batch.observations]), goals2)
+            sub_v, here_v = both.float().split(n, dim=1)
             weights = awr_weights(sub_v.mean(0) - here_v.mean(0), self.high_level_beta, self.weight_clip)
-        log_prob = self.high_level_policy.log_prob(batch.observations, batch.goals, batch.subgoal_targets)
-        high_level_loss = -(weights * log_prob).mean()
+        with autocast():
+            log_prob = self.high_level_policy.log_prob(batch.observations, batch.goals, batch.subgoal_targets)
+        high_level_loss = -(weights * log_prob.float()).mean()
         self.high_level_optimizer.zero_grad(set_to_none=True)
         high_level_loss.backward()
         self.high_level_optimizer.step()

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import copy
+import functools
 import math
+from collections.abc import Callable
 
 import torch as th
 import torch.nn.functional as F
@@ -20,14 +22,42 @@ def expectile_loss(diff: th.Tensor, tau: float) -> th.Tensor:
     return (weight * diff.pow(2)).mean()
 
 
-def mlp(input_dim: int, output_dim: int, net_arch: list[int], layer_norm: bool = False) -> nn.Sequential:
+def bf16_autocast(device: th.device | str, enabled: bool) -> th.autocast:
+    """bfloat16 autocast on ``device``'s type if ``enabled``; if not, autocast off, even in a caller's region."""
+    return th.autocast(device_type=th.device(device).type, dtype=th.bfloat16, enabled=enabled)
+
+
+def fp32_output(layer: Callable[[th.Tensor], th.Tensor], h: th.Tensor) -> th.Tensor:
+    """
+    ``layer(h)`` in fp32 even under autocast. The output layers of the critics and policies run this way: their
+    outputs are the values and actions the losses and TD targets are computed from, and bf16 keeps 8 bits of
+    mantissa (a value of 50 would be rounded to a multiple of 0.25, above the size of a scaled reward). The layer
+    is one narrow matmul, so the hidden layers keep almost all of bf16's speed.
+    """
+    if not th.is_autocast_enabled(h.device.type):
+        return layer(h)
+    with th.autocast(device_type=h.device.type, enabled=False):
+        return layer(h.float())
+
+
+class MLP(nn.Sequential):
+    """An ``nn.Sequential`` whose last layer runs in fp32 under autocast (see :func:`fp32_output`)."""
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        for layer in self[:-1]:
+            x = layer(x)
+        return fp32_output(self[-1], x)
+
+
+def mlp(input_dim: int, output_dim: int, net_arch: list[int], layer_norm: bool = False) -> MLP:
+    """ReLU MLP as SB3 builds it, or Linear-LayerNorm-GELU blocks with ``layer_norm``; fp32 output layer."""
     if not layer_norm:
-        return nn.Sequential(*create_mlp(input_dim, output_dim, net_arch, nn.ReLU))
+        return MLP(*create_mlp(input_dim, output_dim, net_arch, nn.ReLU))
     layers: list[nn.Module] = []
     for size in net_arch:
         layers += [nn.Linear(input_dim, size), nn.LayerNorm(size), nn.GELU()]
         input_dim = size
-    return nn.Sequential(*layers, nn.Linear(input_dim, output_dim))
+    return MLP(*layers, nn.Linear(input_dim, output_dim))
 
 
 class EnsembleMLP(nn.Module):
@@ -36,7 +66,8 @@ class EnsembleMLP(nn.Module):
     (``torch.baddbmm`` over stacked weights) instead of one small matmul per member and layer.
 
     Each member is the MLP of :func:`mlp` (ReLU, or Linear-LayerNorm-GELU with ``layer_norm``), initialized as
-    ``n_members`` such MLPs built one after the other would be.
+    ``n_members`` such MLPs built one after the other would be. As there, the output layer runs in fp32 under
+    autocast.
 
     :param n_members: number of MLPs
     :param input_dim: input dimension
@@ -73,13 +104,15 @@ class EnsembleMLP(nn.Module):
         h = x.reshape(1, -1, x.shape[-1]).expand(self.n_members, -1, -1)
         last = len(self.weights) - 1
         for i, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if i == last:
+                h = fp32_output(functools.partial(th.baddbmm, bias, batch2=weight), h)
+                break
             h = th.baddbmm(bias, h, weight)
-            if i < last:
-                if self.layer_norm:
-                    h = F.layer_norm(h, h.shape[-1:]) * self.norm_weights[i] + self.norm_biases[i]
-                    h = F.gelu(h)
-                else:
-                    h = F.relu(h)
+            if self.layer_norm:
+                h = F.layer_norm(h, h.shape[-1:]) * self.norm_weights[i] + self.norm_biases[i]
+                h = F.gelu(h)
+            else:
+                h = F.relu(h)
         return h.reshape(self.n_members, *lead, -1)
 
 
@@ -140,19 +173,29 @@ class IQLCritic(nn.Module):
         """A(s, a) = Q(s, a) - V(s), on unscaled values."""
         return self.q_value(states, actions) - self.value(states)
 
-    def train_step(self, batch: TransitionBatch) -> dict[str, th.Tensor]:
-        """One gradient step of V then Q, then the target update; returns the losses (0-dim tensors)."""
-        with th.no_grad():
-            target_q = self.q_value(batch.states, batch.actions)
-        v = self.value(batch.states)
+    def train_step(self, batch: TransitionBatch, bf16: bool = False) -> dict[str, th.Tensor]:
+        """
+        One gradient step of V then Q, then the target update; returns the losses (0-dim tensors).
+
+        :param batch: transitions (normalized states, scaled actions and rewards)
+        :param bf16: run the forward passes under bfloat16 autocast. The weights, the optimizer states, the output
+            layers (:func:`fp32_output`), the TD targets and the losses stay fp32.
+        """
+        autocast = functools.partial(bf16_autocast, batch.states.device, bf16)
+        with th.no_grad(), autocast():
+            target_q = self.q_value(batch.states, batch.actions).float()
+        with autocast():
+            v = self.value(batch.states).float()
         v_loss = expectile_loss(target_q - v, self.tau)
         self.v_optimizer.zero_grad(set_to_none=True)
         v_loss.backward()
         self.v_optimizer.step()
 
-        with th.no_grad():
-            target = batch.rewards + self.gamma * (1.0 - batch.terminals) * self.value(batch.next_states)
-        q = self.q_nets(th.cat([batch.states, batch.actions], dim=-1)).squeeze(-1)
+        with th.no_grad(), autocast():
+            next_v = self.value(batch.next_states).float()
+        target = batch.rewards + self.gamma * (1.0 - batch.terminals) * next_v
+        with autocast():
+            q = self.q_nets(th.cat([batch.states, batch.actions], dim=-1)).squeeze(-1).float()
         # The sum over the two heads of their mean squared errors.
         q_loss = (q - target).pow(2).mean(-1).sum()
         self.q_optimizer.zero_grad(set_to_none=True)

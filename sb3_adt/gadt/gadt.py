@@ -175,7 +175,7 @@ class GADT(OfflineAlgorithm):
         )  # fmt: skip
 
     def _critic_update(self, sampler: GoalSampler) -> dict[str, float]:  # type: ignore[override]
-        return self.policy.critic.train_step(sampler.sample(self.critic_batch_size))
+        return self.policy.critic.train_step(sampler.sample(self.critic_batch_size), bf16=self.bf16_enabled)
 
     def _relabel(self, rows: np.ndarray, states: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         data = self._require_data()

@@ -117,7 +117,7 @@ class VADT(OfflineAlgorithm):
         return ["policy.critic.q_optimizer", "policy.critic.v_optimizer"]
 
     def _critic_update(self, sampler: TransitionSampler) -> dict[str, float]:
-        return self.policy.critic.train_step(sampler.sample(self.critic_batch_size))
+        return self.policy.critic.train_step(sampler.sample(self.critic_batch_size), bf16=self.bf16_enabled)
 
     def _relabel(self, rows: np.ndarray, states: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         prompts = self.policy.high_level.relabel(states, actions)

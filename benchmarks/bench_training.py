@@ -2,10 +2,10 @@
 Training and inference speed of sb3_adt against reference implementations, in one process on the same batch shapes.
 
 Timed: the V-ADT actor step (``train_step``, fp32 and ``bf16=True``) against a CORL-style Decision Transformer written
-here and d3rlpy's ``DecisionTransformer``; the embedded IQL critic update and the full ``IQL`` baseline update against
-d3rlpy's ``IQL``; G-ADT's HIQL critic update; the segment sampler; flattening a 1M-step Minari dataset; and
-``predict`` latency with a full context for 1 and 16 envs. Prints a table (figure, value, unit, target, ratio,
-pass/fail) and writes it as JSON with the machine it ran on.
+here and d3rlpy's ``DecisionTransformer``; the embedded IQL critic update and the full ``IQL`` baseline update (fp32
+and ``bf16=True``) against d3rlpy's ``IQL``; G-ADT's HIQL critic update (fp32 and bf16); the segment sampler;
+flattening a 1M-step Minari dataset; and ``predict`` latency with a full context for 1 and 16 envs. Prints a table
+(figure, value, unit, target, ratio, pass/fail) and writes it as JSON with the machine it ran on.
 
     python benchmarks/bench_training.py [--quick] [--threads 1] [--steps 20] [--json PATH] [--skip-d3rlpy]
 
@@ -380,6 +380,19 @@ class Bench:
         print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)
 
 
+def with_bf16(model: Any, fn: Callable[[], Any]) -> Callable[[], Any]:
+    """``fn`` run with the model option ``bf16=True`` (the fp32 and bf16 candidates then share one model)."""
+
+    def step() -> Any:
+        model.bf16 = True
+        try:
+            return fn()
+        finally:
+            model.bf16 = False
+
+    return step
+
+
 def actor_steps(bench: Bench, data: Any) -> tuple[Any, dict[str, Callable[[], Any]]]:
     """
     A V-ADT at the given shapes, with its relabeled segment sampler, and the gradient steps of the actor group:
@@ -395,13 +408,6 @@ def actor_steps(bench: Bench, data: Any) -> tuple[Any, dict[str, Callable[[], An
     )  # fmt: skip
     vadt.learn(0)  # builds the relabeled segment sampler, as the first learn() does after the critic
     segments = vadt._segment_sampler
-
-    def bf16_step() -> dict[str, float]:
-        vadt.bf16 = True
-        try:
-            return vadt.train_step()
-        finally:
-            vadt.bf16 = False
 
     policy = vadt.policy
     ref = ReferenceDT(
@@ -424,7 +430,7 @@ def actor_steps(bench: Bench, data: Any) -> tuple[Any, dict[str, Callable[[], An
         schedule.step()
         return loss.item()
 
-    return vadt, {"fp32": vadt.train_step, "bf16": bf16_step, "corl": ref_step}
+    return vadt, {"fp32": vadt.train_step, "bf16": with_bf16(vadt, vadt.train_step), "corl": ref_step}
 
 
 def d3rlpy_dataset(d3rlpy: Any, data: Any) -> Any:
@@ -461,7 +467,10 @@ def d3rlpy_dt_step(bench: Bench, d3rlpy: Any, dataset: Any, max_timestep: int) -
 
 
 def critic_steps(bench: Bench, vadt: Any, data: Any) -> dict[str, Callable[[], Any]]:
-    """V-ADT's IQL critic update (Q twin, expectile V, Polyak) and the ``IQL`` baseline's critic-plus-actor update."""
+    """
+    V-ADT's IQL critic update (Q twin, expectile V, Polyak) and the ``IQL`` baseline's critic-plus-actor update, each
+    in fp32 and with ``bf16=True``.
+    """
     from sb3_adt import IQL
 
     args = bench.args
@@ -479,7 +488,11 @@ def critic_steps(bench: Bench, vadt: Any, data: Any) -> dict[str, Callable[[], A
         iql._critic_update(iql_transitions)
         iql.train_step()
 
-    return {"critic": lambda: vadt._critic_update(transitions), "iql": iql_step}
+    critic_step = lambda: vadt._critic_update(transitions)  # noqa: E731
+    return {
+        "critic": critic_step, "critic_bf16": with_bf16(vadt, critic_step), "iql": iql_step,
+        "iql_bf16": with_bf16(iql, iql_step),
+    }  # fmt: skip
 
 
 def d3rlpy_iql_step(bench: Bench, d3rlpy: Any, dataset: Any) -> Callable[[], Any]:
@@ -496,8 +509,8 @@ def d3rlpy_iql_step(bench: Bench, d3rlpy: Any, dataset: Any) -> Callable[[], Any
     return lambda: algo.update(next(batches))
 
 
-def bench_hiql(bench: Bench, goal_data: Any) -> tuple[Figure, list[int]]:
-    """G-ADT's HIQL critic update (value and high-level policy) at HIQL's default sizes."""
+def bench_hiql(bench: Bench, goal_data: Any) -> tuple[list[Figure], list[int]]:
+    """G-ADT's HIQL critic update (value and high-level policy) at HIQL's default sizes, fp32 and ``bf16=True``."""
     from sb3_adt import GADT
 
     args = bench.args
@@ -507,11 +520,14 @@ def bench_hiql(bench: Bench, goal_data: Any) -> tuple[Figure, list[int]]:
         device=bench.device,
     )  # fmt: skip
     goals = gadt._make_transition_sampler()
-    times = bench.timed({"hiql": lambda: gadt._critic_update(goals)})["hiql"]
-    hiql = measured("sb3_adt HIQL critic update (G-ADT pretraining)", times)
+    step = lambda: gadt._critic_update(goals)  # noqa: E731
+    times = bench.timed({"fp32": step, "bf16": with_bf16(gadt, step)})
+    hiql = measured("sb3_adt HIQL critic update (G-ADT pretraining)", times["fp32"])
     hiql.note = f"{1e3 / hiql.value:.1f} steps/s"
+    bf16 = measured("sb3_adt HIQL critic update, bf16=True", times["bf16"])
+    bf16.ratio, bf16.ratio_unit, bf16.note = hiql.value / bf16.value, "x fp32", f"{1e3 / bf16.value:.1f} steps/s"
     hidden = [m.out_features for m in gadt.policy.critic.v_nets[0] if isinstance(m, nn.Linear)][:-1]
-    return hiql, hidden
+    return [hiql, bf16], hidden
 
 
 def run(args: argparse.Namespace) -> tuple[list[Figure], dict[str, Any]]:
@@ -566,26 +582,31 @@ def run(args: argparse.Namespace) -> tuple[list[Figure], dict[str, Any]]:
     sampler.passed = sampler.ratio < 2.0
     figures = [actor, bf16, corl, d3_dt, d3_traj, sampler]
 
-    bench.log("critic group: IQL critic, IQL baseline" + (", d3rlpy IQL" if d3rlpy else ""))
+    bench.log("critic group: IQL critic and IQL baseline, fp32 and bf16" + (", d3rlpy IQL" if d3rlpy else ""))
     steps = critic_steps(bench, vadt, data)
     if d3rlpy is not None:
         steps["d3rlpy"] = d3rlpy_iql_step(bench, d3rlpy, dataset)
     times = bench.timed(steps)
     critic = measured("sb3_adt IQL critic update (V-ADT pretraining)", times["critic"])
+    critic_bf16 = measured("sb3_adt IQL critic update, bf16=True", times["critic_bf16"])
     full = measured("sb3_adt IQL baseline update (critic + actor)", times["iql"])
+    full_bf16 = measured("sb3_adt IQL baseline update, bf16=True", times["iql_bf16"])
     d3_iql = absent("d3rlpy IQL update (critic + actor)")
     d3_trans = absent("d3rlpy transition sampling, per batch")
     if d3rlpy is not None:
         d3_iql = measured(d3_iql.name, times["d3rlpy"])
         sample = lambda: dataset.sample_transition_batch(args.critic_batch_size)  # noqa: E731
         d3_trans = measured(d3_trans.name, bench.timed({"sample": sample}, n_warmup=1)["sample"])
-    speedup(critic, d3_iql, critic, 2.0, ">= 2x faster than d3rlpy IQL")
-    speedup(full, d3_iql, full, 2.0, ">= 2x faster than d3rlpy IQL")
-    figures += [critic, full, d3_iql, d3_trans]
+    # d3rlpy's IQL has no bf16 option: its update is the fp32 reference of both sb3_adt rows.
+    for ours, fp32 in ((critic, critic), (critic_bf16, critic), (full, full), (full_bf16, full)):
+        speedup(ours, d3_iql, ours, 2.0, ">= 2x faster than d3rlpy IQL")
+        if ours is not fp32:
+            ours.note = f"{fp32.value / ours.value:.2f}x fp32"
+    figures += [critic, critic_bf16, full, full_bf16, d3_iql, d3_trans]
 
-    bench.log("HIQL critic")
+    bench.log("HIQL critic, fp32 and bf16")
     hiql, hiql_hidden = bench_hiql(bench, OfflineData.from_minari("bench/goals-v0"))
-    figures.append(hiql)
+    figures += hiql
 
     bench.log("predict")
     for n_envs, limit in ((1, 1.0), (16, 3.0)):

@@ -24,10 +24,13 @@ ROWS = {
     "d3rlpy trajectory sampling, per batch",
     "segment sampler, per batch",
     "sb3_adt IQL critic update (V-ADT pretraining)",
+    "sb3_adt IQL critic update, bf16=True",
     "sb3_adt IQL baseline update (critic + actor)",
+    "sb3_adt IQL baseline update, bf16=True",
     "d3rlpy IQL update (critic + actor)",
     "d3rlpy transition sampling, per batch",
     "sb3_adt HIQL critic update (G-ADT pretraining)",
+    "sb3_adt HIQL critic update, bf16=True",
     "predict, 1 env, full context",
     "predict, 16 envs, full context",
     "flatten 3,000-step Minari dataset (OfflineData.from_minari)",
@@ -99,6 +102,7 @@ def test_tiny_run_without_d3rlpy_reports_every_figure(bench, tmp_path, monkeypat
     assert figures["sb3_adt IQL critic update (V-ADT pretraining)"]["passed"] is None
     assert isinstance(figures["reference CORL-style DT step (nn.MultiheadAttention, 3 tokens)"]["ratio"], float)
     assert figures["segment sampler, per batch"]["ratio_unit"] == "% of actor step"
+    assert figures["sb3_adt HIQL critic update, bf16=True"]["ratio_unit"] == "x fp32"
     assert "d3rlpy not installed" in printed and "pass/fail" in printed
     assert report["machine"]["torch"] == th.__version__
     assert report["config"]["hiql_net_arch"] == [16]
@@ -113,3 +117,5 @@ def test_tiny_run_with_d3rlpy_times_its_updates(bench, tmp_path):
         assert figures[name]["value"] > 0
     assert isinstance(figures["d3rlpy DecisionTransformer update"]["passed"], bool)
     assert isinstance(figures["sb3_adt IQL baseline update (critic + actor)"]["ratio"], float)
+    bf16 = figures["sb3_adt IQL critic update, bf16=True"]
+    assert isinstance(bf16["passed"], bool) and bf16["note"].endswith("x fp32"), bf16

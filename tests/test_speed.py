@@ -48,7 +48,7 @@ def test_bf16_learns_as_well_as_fp32(pendulum_dataset):
     assert scores[False] > random_score + 400 and scores[True] > random_score + 400, (scores, random_score)
     assert abs(scores[True] - scores[False]) < 150, scores
     # The critics learnt the same values (V-ADT's prompts are V(s) of the dataset's states).
-    assert abs(values[True] - values[False]) < 0.05 * abs(values[False]), values
+    assert abs(values[True] - values[False]) < 0.02 * abs(values[False]), values
 
 
 def test_bf16_auto_follows_the_hardware(pendulum_dataset):

@@ -107,6 +107,20 @@ def test_iql_critic_bf16_runs_hidden_layers_in_bf16_and_keeps_fp32_state(pendulu
         th.testing.assert_close(bf16_logs[key], fp32_logs[key], rtol=0.05, atol=1e-3)
 
 
+def test_critic_forward_follows_bf16_inside_a_callers_autocast(pendulum_dataset):
+    """The critic's forward passes follow ``bf16``, not an autocast region the caller happens to be in."""
+    model = VADT(dataset="test/pendulum-mixed-v0", device="cpu", **SMALL)
+    critic, batch = model.policy.critic, model._make_transition_sampler().sample(32)
+    seen, hooks = output_dtypes({"hidden": critic.v_net[0]})
+    with th.autocast(device_type="cpu", dtype=th.bfloat16):
+        critic.train_step(batch, bf16=False)
+        fp32_pass = seen["hidden"]
+        critic.train_step(batch, bf16=True)
+    for hook in hooks:
+        hook.remove()
+    assert (fp32_pass, seen["hidden"]) == (th.float32, th.bfloat16)
+
+
 def test_hiql_critic_bf16_keeps_fp32_state_and_losses():
     th.manual_seed(0)
     critic = HIQLCritic(4, 2, 4, net_arch=[32, 32])

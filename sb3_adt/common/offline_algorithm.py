@@ -110,10 +110,10 @@ class OfflineAlgorithm(BaseAlgorithm):
     :param bf16: run the forward passes of every training step under bfloat16 autocast, those of the critic
         pretraining (``_critic_update``) and of the transformer (or MLP actor): ``True``, ``False``, or ``"auto"``
         (on where :func:`bf16_is_fast`: CUDA devices with bf16, CPUs with AMX or AVX-512 BF16). The weights, the
-        optimizers, the critics' output layers, their targets and every loss stay fp32; relabeling the dataset
-        (prompts, advantages, weights) runs in fp32 (even inside a caller's autocast region) and ``predict``
-        ignores ``bf16``. On a CPU with AMX the transformer
-        step is about 1.5x faster, the IQL critic step about 1.25x; on CPUs without native bf16 both are slower.
+        optimizers, the output layers of the critics and MLP actors, the targets and every loss stay fp32;
+        relabeling the dataset (prompts, advantages, weights) runs in fp32 (even inside a caller's autocast region)
+        and ``predict`` ignores ``bf16``. On a CPU with AMX the transformer step is about 1.6x faster, the HIQL
+        critic step 1.6x, the IQL critic step 1.1-1.25x; on CPUs without native bf16 all are slower.
         ``tests/test_speed.py`` checks that V-ADT learns as well with it as without.
     :param critic_steps: gradient steps of the critic pretraining
     :param critic_batch_size: critic minibatch size (transitions)

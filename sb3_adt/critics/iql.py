@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import math
@@ -22,17 +23,23 @@ def expectile_loss(diff: th.Tensor, tau: float) -> th.Tensor:
     return (weight * diff.pow(2)).mean()
 
 
-def bf16_autocast(device: th.device | str, enabled: bool) -> th.autocast:
-    """bfloat16 autocast on ``device``'s type if ``enabled``; if not, autocast off, even in a caller's region."""
-    return th.autocast(device_type=th.device(device).type, dtype=th.bfloat16, enabled=enabled)
+def bf16_autocast(device: th.device, enabled: bool) -> contextlib.AbstractContextManager:
+    """
+    The context of a forward pass: bfloat16 autocast on ``device``'s type if ``enabled``; if not, autocast off, also
+    inside a caller's autocast region.
+    """
+    if not enabled and not th.is_autocast_enabled(device.type):
+        # Nothing to turn off: entering th.autocast costs tens of microseconds, ~2% of an fp32 IQL step.
+        return contextlib.nullcontext()
+    return th.autocast(device_type=device.type, dtype=th.bfloat16, enabled=enabled)
 
 
 def fp32_output(layer: Callable[[th.Tensor], th.Tensor], h: th.Tensor) -> th.Tensor:
     """
     ``layer(h)`` in fp32 even under autocast. The output layers of the critics and policies run this way: their
     outputs are the values and actions the losses and TD targets are computed from, and bf16 keeps 8 bits of
-    mantissa (a value of 50 would be rounded to a multiple of 0.25, above the size of a scaled reward). The layer
-    is one narrow matmul, so the hidden layers keep almost all of bf16's speed.
+    mantissa (a value near 50 would be rounded to a multiple of 0.25, coarser than a scaled reward of 0.1). The
+    layer is one narrow matmul, so the step keeps almost all of bf16's speed.
     """
     if not th.is_autocast_enabled(h.device.type):
         return layer(h)
@@ -44,9 +51,10 @@ class MLP(nn.Sequential):
     """An ``nn.Sequential`` whose last layer runs in fp32 under autocast (see :func:`fp32_output`)."""
 
     def forward(self, x: th.Tensor) -> th.Tensor:
-        for layer in self[:-1]:
+        *hidden, output = self
+        for layer in hidden:
             x = layer(x)
-        return fp32_output(self[-1], x)
+        return fp32_output(output, x)
 
 
 def mlp(input_dim: int, output_dim: int, net_arch: list[int], layer_norm: bool = False) -> MLP:

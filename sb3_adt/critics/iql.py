@@ -23,12 +23,20 @@ def expectile_loss(diff: th.Tensor, tau: float) -> th.Tensor:
     return (weight * diff.pow(2)).mean()
 
 
+def autocast_enabled(device_type: str) -> bool:
+    """Whether autocast is on for ``device_type`` here (a caller's region included)."""
+    try:
+        return th.is_autocast_enabled(device_type)
+    except TypeError:  # torch < 2.4 has no device argument
+        return th.is_autocast_cpu_enabled() if device_type == "cpu" else th.is_autocast_enabled()
+
+
 def bf16_autocast(device: th.device, enabled: bool) -> contextlib.AbstractContextManager:
     """
     The context of a forward pass: bfloat16 autocast on ``device``'s type if ``enabled``; if not, autocast off, also
     inside a caller's autocast region.
     """
-    if not enabled and not th.is_autocast_enabled(device.type):
+    if not enabled and not autocast_enabled(device.type):
         # Nothing to turn off: entering th.autocast costs tens of microseconds, ~2% of an fp32 IQL step.
         return contextlib.nullcontext()
     return th.autocast(device_type=device.type, dtype=th.bfloat16, enabled=enabled)
@@ -41,7 +49,7 @@ def fp32_output(layer: Callable[[th.Tensor], th.Tensor], h: th.Tensor) -> th.Ten
     mantissa (a value near 50 would be rounded to a multiple of 0.25, coarser than a scaled reward of 0.1). The
     layer is one narrow matmul, so the step keeps almost all of bf16's speed.
     """
-    if not th.is_autocast_enabled(h.device.type):
+    if not autocast_enabled(h.device.type):
         return layer(h)
     with th.autocast(device_type=h.device.type, enabled=False):
         return layer(h.float())

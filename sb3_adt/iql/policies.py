@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.type_aliases import Schedule
@@ -32,6 +33,14 @@ class MlpActor(nn.Module):
 
     def forward(self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor) -> th.Tensor:
         return th.tanh(self.net(th.cat([prompts, states], dim=-1)))
+
+    def predict_last(
+        self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor, positions: np.ndarray
+    ) -> th.Tensor:
+        """The action of row ``i`` at window position ``positions[i]`` (the transformer's inference signature)."""
+        rows = th.arange(len(states), device=states.device)
+        at = th.as_tensor(positions, device=states.device)
+        return th.tanh(self.net(th.cat([prompts[rows, at], states[rows, at]], dim=-1)))
 
 
 def install_mlp_actor(

@@ -27,7 +27,7 @@ import tempfile
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -574,13 +574,19 @@ def run(args: argparse.Namespace) -> tuple[list[Figure], dict[str, Any]]:
         d3_traj = measured(d3_traj.name, bench.timed({"sample": sample}, n_warmup=1)["sample"])
     speedup(corl, corl, actor, 3.0, "sb3_adt actor >= 3x faster")
     speedup(d3_dt, d3_dt, actor, 3.0, "sb3_adt actor >= 3x faster")
+    # The same references against the bf16 actor (the references have no bf16 option: they run in fp32).
+    against_bf16 = []
+    for ref in (corl, d3_dt):
+        row = replace(ref, name=f"{ref.name.split(' (')[0]}, vs the bf16 actor")
+        speedup(row, ref, bf16, 3.0, "sb3_adt bf16 actor >= 3x faster")
+        against_bf16.append(row)
     segments = vadt._segment_sampler
     sample = lambda: segments.sample(args.batch_size)  # noqa: E731
     sampler = measured("segment sampler, per batch", bench.timed({"sample": sample}, 5 * args.steps)["sample"])
     sampler.target = "< 2% of an actor step"
     sampler.ratio, sampler.ratio_unit = 100 * sampler.value / actor.value, "% of actor step"
     sampler.passed = sampler.ratio < 2.0
-    figures = [actor, bf16, corl, d3_dt, d3_traj, sampler]
+    figures = [actor, bf16, corl, d3_dt, *against_bf16, d3_traj, sampler]
 
     bench.log("critic group: IQL critic and IQL baseline, fp32 and bf16" + (", d3rlpy IQL" if d3rlpy else ""))
     steps = critic_steps(bench, vadt, data)

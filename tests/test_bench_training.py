@@ -21,6 +21,8 @@ ROWS = {
     "sb3_adt V-ADT actor step, bf16=True",
     "reference CORL-style DT step (nn.MultiheadAttention, 3 tokens)",
     "d3rlpy DecisionTransformer update",
+    "reference CORL-style DT step, vs the bf16 actor",
+    "d3rlpy DecisionTransformer update, vs the bf16 actor",
     "d3rlpy trajectory sampling, per batch",
     "segment sampler, per batch",
     "sb3_adt IQL critic update (V-ADT pretraining)",
@@ -101,6 +103,7 @@ def test_tiny_run_without_d3rlpy_reports_every_figure(bench, tmp_path, monkeypat
     # Comparisons with d3rlpy are not judged without it; those with the CORL-style reference are.
     assert figures["sb3_adt IQL critic update (V-ADT pretraining)"]["passed"] is None
     assert isinstance(figures["reference CORL-style DT step (nn.MultiheadAttention, 3 tokens)"]["ratio"], float)
+    assert isinstance(figures["reference CORL-style DT step, vs the bf16 actor"]["passed"], bool)
     assert figures["segment sampler, per batch"]["ratio_unit"] == "% of actor step"
     assert figures["sb3_adt HIQL critic update, bf16=True"]["ratio_unit"] == "x fp32"
     assert "d3rlpy not installed" in printed and "pass/fail" in printed
@@ -116,6 +119,7 @@ def test_tiny_run_with_d3rlpy_times_its_updates(bench, tmp_path):
     for name in ("d3rlpy DecisionTransformer update", "d3rlpy IQL update (critic + actor)"):
         assert figures[name]["value"] > 0
     assert isinstance(figures["d3rlpy DecisionTransformer update"]["passed"], bool)
+    assert isinstance(figures["d3rlpy DecisionTransformer update, vs the bf16 actor"]["passed"], bool)
     assert isinstance(figures["sb3_adt IQL baseline update (critic + actor)"]["ratio"], float)
     bf16 = figures["sb3_adt IQL critic update, bf16=True"]
     assert isinstance(bf16["passed"], bool) and bf16["note"].endswith("x fp32"), bf16

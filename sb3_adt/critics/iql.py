@@ -26,10 +26,7 @@ def expectile_loss(diff: th.Tensor, tau: float) -> th.Tensor:
 
 def autocast_enabled(device_type: str) -> bool:
     """Whether autocast is on for ``device_type`` here (a caller's region included)."""
-    try:
-        return th.is_autocast_enabled(device_type)
-    except TypeError:  # torch < 2.4 has no device argument
-        return th.is_autocast_cpu_enabled() if device_type == "cpu" else th.is_autocast_enabled()
+    return th.is_autocast_enabled(device_type)
 
 
 def bf16_autocast(device: th.device, enabled: bool) -> contextlib.AbstractContextManager:

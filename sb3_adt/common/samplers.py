@@ -7,6 +7,8 @@ from typing import NamedTuple
 import numpy as np
 import torch as th
 
+from sb3_adt.common.validation import check_int
+
 
 class TransitionBatch(NamedTuple):
     states: th.Tensor
@@ -182,13 +184,12 @@ def hindsight_subgoal_rows(rows: np.ndarray, last_rows: np.ndarray, way_steps: i
 
 def check_goal_sampling(way_steps: int, p_curr: float, p_traj: float, p_random: float, gamma: float) -> np.ndarray:
     """Validate HIQL's goal-sampling arguments; return the probabilities (current, trajectory, random)."""
+    check_int("way_steps", way_steps, 1)
     probs = np.array([p_curr, p_traj, p_random], dtype=np.float64)
     if np.any(probs < 0) or abs(probs.sum() - 1.0) > 1e-6:
         raise ValueError(f"p_curr, p_traj and p_random must be non-negative and sum to 1, got {probs.tolist()}")
     if not 0.0 < gamma < 1.0:
         raise ValueError(f"gamma must be in (0, 1) for the geometric goal offset, got {gamma}")
-    if way_steps < 1:
-        raise ValueError(f"way_steps must be at least 1, got {way_steps}")
     return probs
 
 

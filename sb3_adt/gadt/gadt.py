@@ -16,7 +16,6 @@ from sb3_adt.common.offline_algorithm import OfflineAlgorithm
 from sb3_adt.common.samplers import GoalSampler, check_goal_sampling, episode_last_rows, hindsight_subgoal_rows
 from sb3_adt.common.validation import (
     check_choice,
-    check_int,
     check_learning_rate,
     check_net_arch,
     check_positive,
@@ -109,7 +108,6 @@ class GADT(OfflineAlgorithm):
     ) -> None:
         check_choice("low_level_loss", low_level_loss, ("awr", "regression"))
         check_choice("prompt_space", prompt_space, ("observation", "goal"))
-        check_int("way_steps", way_steps, 1)
         # Checked here too so that bad arguments fail at construction, not at the first learn().
         check_goal_sampling(way_steps, p_curr, p_traj, p_random, gamma)
         check_positive("beta", beta)

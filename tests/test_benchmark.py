@@ -17,6 +17,8 @@ def test_every_algorithm_gets_arguments_its_class_accepts():
     import inspect
 
     for name, spec in ALGORITHMS.items():
+        if spec.peer:  # a function of sb3_adt.benchmark.peers, given the settings as a dict
+            continue
         cls = import_object(spec.path)
         accepted = set()
         for klass in cls.__mro__:

@@ -270,7 +270,7 @@ def test_zoo_configs_and_benchmark_grid_pass_the_argument_checks(minari_root):
     for suite_name, suite in SUITES.items():
         for name, spec in ALGORITHMS.items():
             for dataset in suite.datasets.values():
-                if algorithm_applies(name, dataset):
+                if algorithm_applies(name, dataset) and not spec.peer:
                     kwargs = build_kwargs(suite, name, dataset, 0)
                     kwargs.pop("policy_kwargs")
                     calls.append((f"{suite_name}/{name}", import_object(spec.path), kwargs))

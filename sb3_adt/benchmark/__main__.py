@@ -18,6 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m sb3_adt.benchmark",
         description="Run (algorithm, dataset, seed) grids with one budget through Ray; write the table and plots. "
+        "A rerun skips the runs that have a result, so a grid continues over several sittings. "
         f"Suites: {suites}.",
     )
     parser.add_argument("--suite", choices=sorted(SUITES), default="smoke")
@@ -35,6 +36,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--verbose", type=int, default=0, help="1: print every run's SB3 logger output")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--retry-failed", action="store_true", help="run again the runs whose result is a failure")
+    parser.add_argument(
+        "--report-only", action="store_true", help="run nothing: rebuild the report from the results on disk"
+    )
+    parser.add_argument("--results-md", default=None, help="also write a results page (markdown) at this path")
     parser.add_argument("--list", action="store_true", help="print the suites and algorithms and exit")
     return parser
 
@@ -57,8 +63,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = run_benchmark(
         args.suite, args.algos, args.datasets, args.seeds, args.out or os.path.join("benchmark_results", args.suite),
         ray_address=args.ray_address, num_cpus=args.num_cpus, threads=args.threads, verbose=args.verbose,
-        progress=not args.no_progress,
+        progress=not args.no_progress, retry_failed=args.retry_failed, report_only=args.report_only,
     )  # fmt: skip
+    if args.results_md:
+        from sb3_adt.benchmark.report import write_results_page
+
+        command = "python -m sb3_adt.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
+        write_results_page(args.out or os.path.join("benchmark_results", args.suite), args.results_md, args.suite,
+                           command.replace(" --report-only", ""))  # fmt: skip
     failed = [r for r in results if r.error]
     for r in failed:
         print(f"[benchmark] {r.algorithm} on {r.dataset} seed {r.seed} failed:\n{r.error}", file=sys.stderr)

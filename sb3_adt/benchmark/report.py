@@ -36,16 +36,24 @@ def _score(result: Any) -> float | None:
     return result.final_normalized if result.final_normalized is not None else None
 
 
-def write_report(results: list[Any], out: Path, suite: str, dataset_ids: dict[str, str], wall_time: float) -> None:
+def write_report(
+    results: list[Any],
+    out: Path,
+    suite: str,
+    suite_spec: Any = None,
+    wall_time: float | None = None,
+    missing: list[tuple[str, str, int]] | None = None,
+) -> None:
     """
-    Fill the normalized scores, then write ``results.json``, ``results.csv``, ``curves.csv``, ``table.md`` and
-    ``learning_curves.png`` under ``out``.
+    Fill the normalized scores, then write ``results.json``, ``results.csv``, ``curves.csv``, ``table.md``,
+    ``diagnostics.md`` and ``learning_curves.png`` under ``out``.
 
-    :param results: the runs' :class:`~sb3_adt.benchmark.runner.RunResult`
+    :param results: the runs' :class:`~sb3_adt.benchmark.training.RunResult`
     :param out: output folder
     :param suite: suite name, for the titles
-    :param dataset_ids: dataset name -> Minari id (for the reference scores)
-    :param wall_time: wall time of the grid, for the table's footer
+    :param suite_spec: the :class:`~sb3_adt.benchmark.suites.Suite` (for the paper's numbers), or None
+    :param wall_time: wall time of this sitting, for the table's footer
+    :param missing: the (algorithm, dataset, seed) of the grid without a result yet
     """
     out = Path(out)
     for result in results:
@@ -71,14 +79,31 @@ def write_report(results: list[Any], out: Path, suite: str, dataset_ids: dict[st
             for i, step in enumerate(r.steps):
                 norm = r.normalized[i] if i < len(r.normalized) else None
                 writer.writerow([r.algorithm, r.dataset, r.seed, step, r.mean_returns[i], norm])
-    (out / "table.md").write_text(markdown_table(results, suite, wall_time))
+    paper = {name: spec.paper for name, spec in suite_spec.datasets.items()} if suite_spec is not None else {}
+    (out / "table.md").write_text(markdown_table(results, suite, wall_time, missing=missing, paper=paper))
+    (out / "diagnostics.md").write_text(diagnostics_table(results))
     plot_curves(results, out / "learning_curves.png", suite)
 
 
-def markdown_table(results: list[Any], suite: str, wall_time: float | None = None) -> str:
-    """Datasets as rows, algorithms as columns: final normalized score, mean ± std over seeds (raw return if none)."""
-    algorithms = sorted({r.algorithm for r in results}, key=_algorithm_order)
-    datasets = sorted({r.dataset for r in results})
+def markdown_table(
+    results: list[Any],
+    suite: str,
+    wall_time: float | None = None,
+    missing: list[tuple[str, str, int]] | None = None,
+    paper: dict[str, dict[str, float]] | None = None,
+) -> str:
+    """
+    Datasets as rows, algorithms as columns: final normalized score, mean ± std over seeds (raw return if none),
+    with the runs still missing counted in their cell, and the paper's scores on the D4RL dataset of the same
+    name in a last column, for orientation.
+    """
+    missing = missing or []
+    paper = {k: v for k, v in (paper or {}).items() if v}
+    lacking: dict[tuple[str, str], int] = defaultdict(int)
+    for algorithm, dataset, _ in missing:
+        lacking[(dataset, algorithm)] += 1
+    algorithms = sorted({r.algorithm for r in results} | {a for a, _, _ in missing}, key=_algorithm_order)
+    datasets = sorted({r.dataset for r in results} | {d for _, d, _ in missing})
     cells: dict[tuple[str, str], list[float]] = defaultdict(list)
     raw: dict[tuple[str, str], bool] = {}
     failed: dict[tuple[str, str], int] = defaultdict(int)
@@ -96,8 +121,8 @@ def markdown_table(results: list[Any], suite: str, wall_time: float | None = Non
         f"Suite `{suite}`: normalized score (100 = the dataset's reference max, 0 = its reference min) of the final "
         f"policy, mean ± std over {len(seeds)} seed(s); `*` marks raw returns (no reference scores).",
         "",
-        "| dataset | " + " | ".join(algorithms) + " |",
-        "|---|" + "---|" * len(algorithms),
+        "| dataset | " + " | ".join(algorithms) + (" | paper, D4RL (not comparable) |" if paper else " |"),
+        "|---|" + "---|" * (len(algorithms) + bool(paper)),
     ]
     for dataset in datasets:
         row = []
@@ -108,14 +133,68 @@ def markdown_table(results: list[Any], suite: str, wall_time: float | None = Non
                 text += " *"
             if failed.get(key):
                 text += f" ({failed[key]} failed)"
+            if lacking.get(key):
+                text += f" ({lacking[key]} missing)"
             row.append(text)
+        if paper:
+            row.append(" · ".join(f"{a} {v:.1f}" for a, v in paper.get(dataset, {}).items()) or "-")
         lines.append(f"| {dataset} | " + " | ".join(row) + " |")
+    if missing:
+        lines += ["", f"{len(missing)} run(s) of the grid have no result yet; the same command continues them."]
     if wall_time is not None:
-        lines += ["", f"{len(results)} runs in {wall_time:.0f} s."]
+        lines += ["", f"{len(results)} runs with a result; this sitting took {wall_time:.0f} s."]
     return "\n".join(lines) + "\n"
 
 
-_ORDER = ["vadt", "gadt", "dt", "iql", "hiql", "vadt-noprompt", "vadt-regression", "vadt-3tokens"]
+def diagnostics_table(results: list[Any]) -> str:
+    """
+    Per (dataset, algorithm) with an IQL critic, means over seeds: V against the Monte Carlo returns (correlation,
+    mean gap), the advantage's spread scaled by beta, the AWR weights' effective sample share and clipped share,
+    and the value prompt's spread.
+    """
+    rows: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in results:
+        if not r.error and r.diagnostics.get("weights"):
+            rows[(r.dataset, r.algorithm)].append(r.diagnostics)
+    lines = [
+        "| dataset | algorithm | corr(V, MC) | mean V - MC | std(beta A) | weights' ESS | clipped "
+        "| prompt mean ± std |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+
+    def mean(items: list[dict[str, Any]], *path: str) -> float:
+        values = []
+        for item in items:
+            for key in path:
+                item = item.get(key, {}) if isinstance(item, dict) else {}
+            if isinstance(item, (int, float)):
+                values.append(float(item))
+        return float(np.mean(values)) if values else float("nan")
+
+    for (dataset, algorithm), items in sorted(rows.items(), key=lambda kv: (kv[0][0], _algorithm_order(kv[0][1]))):
+        prompt = "-"
+        if any("prompt" in d for d in items):
+            prompt = f"{mean(items, 'prompt', 'mean'):.3f} ± {mean(items, 'prompt', 'std'):.3f}"
+        lines.append(
+            f"| {dataset} | {algorithm} | {mean(items, 'v_vs_mc', 'corr'):.2f} | "
+            f"{mean(items, 'v_vs_mc', 'v_minus_mc_mean'):.2f} | {mean(items, 'beta_advantage_std'):.2f} | "
+            f"{mean(items, 'weights', 'ess'):.3f} | {mean(items, 'weights', 'clipped_frac'):.4f} | {prompt} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+_ORDER = [
+    "vadt",
+    "gadt",
+    "dt",
+    "iql",
+    "hiql",
+    "d3rlpy-dt",
+    "d3rlpy-iql",
+    "vadt-noprompt",
+    "vadt-regression",
+    "vadt-3tokens",
+]
 
 
 def _algorithm_order(name: str) -> tuple[int, str]:
@@ -156,3 +235,56 @@ def plot_curves(results: list[Any], path: Path, suite: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def write_results_page(out: Path, page: Path, suite: str, command: str) -> None:
+    """
+    A results page (markdown) from a grid's report under ``out``: the command, the date, the machine and the
+    package versions, the table of scores, the critic diagnostics and the learning curves (copied beside the page
+    as a small PNG).
+
+    :param out: the grid's output folder (with ``table.md``, ``diagnostics.md``, ``learning_curves.png``)
+    :param page: the markdown file to write
+    :param suite: suite name
+    :param command: the command that produced (and continues) the grid
+    """
+    import datetime
+    import os
+    import platform
+    import shutil
+    from importlib.metadata import PackageNotFoundError, version
+
+    out, page = Path(out), Path(page)
+    figure = page.parent / "docs" / "results" / f"{suite}_learning_curves.png"
+    figure.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(out / "learning_curves.png", figure)
+    versions = []
+    for package in ("sb3_adt", "torch", "stable_baselines3", "gymnasium", "gymnasium_robotics", "mujoco", "minari",
+                    "d3rlpy"):  # fmt: skip
+        try:
+            versions.append(f"{package} {version(package)}")
+        except PackageNotFoundError:
+            versions.append(f"{package} (not installed)")
+    cpu = platform.processor() or platform.machine()
+    text = [
+        f"# Results: the `{suite}` suite",
+        "",
+        f"- Command: `{command}` (rerun it to continue a grid: finished runs are skipped)",
+        f"- Date: {datetime.date.today().isoformat()}",
+        f"- Machine: {platform.system()} {platform.release()}, {cpu}, {os.cpu_count()} CPUs, one torch thread per run",
+        f"- Versions: {', '.join(versions)}",
+        "",
+        "## Scores",
+        "",
+        (out / "table.md").read_text(),
+        "## Critic diagnostics",
+        "",
+        "Means over seeds, on the dataset's own rows: see `sb3_adt.benchmark.diagnostics` for what each column is.",
+        "",
+        (out / "diagnostics.md").read_text(),
+        "## Learning curves",
+        "",
+        f"![learning curves]({figure.relative_to(page.parent).as_posix()})",
+        "",
+    ]
+    page.write_text("\n".join(text))

@@ -1,6 +1,12 @@
 """
-The benchmark runner: one function trains and evaluates one (algorithm, dataset, seed); :func:`run_benchmark`
-runs the grid in parallel through Ray (a local instance, or a cluster at ``ray_address``) and writes the report.
+The benchmark runner: :func:`run_benchmark` runs a suite's grid of (algorithm, dataset, seed) in parallel through Ray
+(a local instance, or a cluster at ``ray_address``), one :func:`~sb3_adt.benchmark.training.train_and_evaluate` per
+run, and writes the report.
+
+A grid may take longer than one sitting. Each finished run is written to ``runs/<algorithm>/<dataset>/seed_<k>/
+result.json`` as soon as it ends, and the same command run again skips the runs that have a result (failed ones too,
+unless ``retry_failed``), so the grid continues where it stopped. The report is rebuilt from every result on disk and
+marks what is missing.
 """
 
 from __future__ import annotations
@@ -8,140 +14,62 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, algorithm_applies, load_offline_data
+from sb3_adt.benchmark.training import RunResult, build_kwargs, train_and_evaluate
 
-from sb3_adt.benchmark.suites import (
-    ALGORITHMS,
-    SUITES,
-    DatasetSpec,
-    Suite,
-    algorithm_applies,
-    import_object,
-    load_offline_data,
-)
+__all__ = ["RunResult", "build_kwargs", "load_results", "run_benchmark", "train_and_evaluate"]
+
+RESULT_FILE = "result.json"
 
 
-@dataclass
-class RunResult:
-    """The outcome of one (algorithm, dataset, seed): the learning curve and the final evaluation."""
-
-    algorithm: str
-    dataset: str
-    dataset_id: str
-    seed: int
-    steps: list[int] = field(default_factory=list)
-    mean_returns: list[float] = field(default_factory=list)
-    normalized: list[float | None] = field(default_factory=list)
-    final_returns: list[float] = field(default_factory=list)
-    final_return: float = float("nan")
-    final_normalized: float | None = None
-    wall_time_s: float = 0.0
-    log_dir: str = ""
-    error: str | None = None
+def run_dir(out: Path, algorithm: str, dataset: str, seed: int) -> Path:
+    """Where one run writes its logs and its ``result.json``."""
+    return out / "runs" / algorithm / dataset / f"seed_{seed}"
 
 
-def build_kwargs(suite: Suite, algorithm: str, dataset: DatasetSpec, seed: int) -> dict[str, Any]:
-    """Constructor arguments of one run: the suite's budget and architecture, the dataset's domain, the variant."""
-    spec = ALGORITHMS[algorithm]
-    kwargs: dict[str, Any] = {**suite.common, **dataset.settings(algorithm), **spec.kwargs, "seed": seed}
-    if spec.uses_critic:
-        kwargs["critic_steps"] = suite.critic_steps
-    else:
-        kwargs.pop("critic_batch_size", None)
-    if not spec.uses_transformer:
-        kwargs.pop("context_len", None)
-        kwargs.pop("warmup_steps", None)
-        policy_kwargs = dict(suite.mlp)
-    else:
-        policy_kwargs = dict(suite.transformer)
-    policy_kwargs.update(spec.policy_kwargs)
-    kwargs["policy_kwargs"] = policy_kwargs
-    if not spec.uses_critic:
-        for key in ("beta", "expectile", "value_prompt_scale", "reward_scale", "reward_shift", "gamma"):
-            kwargs.pop(key, None)
-    return kwargs
+def write_result(result: RunResult, directory: Path) -> None:
+    """Write a run's result as soon as it ends (to a temporary name first, so that no half file is ever read)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    tmp = directory / f"{RESULT_FILE}.tmp"
+    tmp.write_text(json.dumps(asdict(result), indent=1))
+    os.replace(tmp, directory / RESULT_FILE)
 
 
-def train_and_evaluate(
-    algorithm: str,
-    dataset_name: str,
-    seed: int,
-    suite: Suite,
-    data: Any,
-    eval_spec: Any,
-    refs: tuple[float, float] | None,
-    out_dir: str,
-    threads: int = 1,
-    verbose: int = 0,
-) -> RunResult:
-    """
-    Train one algorithm on one dataset with the suite's budget, evaluating every ``eval_freq`` gradient steps and
-    at the end, logging through SB3's logger (CSV and JSON lines under ``out_dir``).
+def load_results(out: str | os.PathLike) -> list[RunResult]:
+    """Every run result written under ``out`` (by this or earlier sittings)."""
+    known = {f.name for f in fields(RunResult)}
+    results = []
+    for path in sorted(Path(out).glob(f"runs/*/*/seed_*/{RESULT_FILE}")):
+        raw = json.loads(path.read_text())
+        results.append(RunResult(**{k: v for k, v in raw.items() if k in known}))
+    return results
 
-    :param algorithm: name in :data:`~sb3_adt.benchmark.suites.ALGORITHMS`
-    :param dataset_name: name of the dataset in the suite
-    :param seed: seed of the run (model and evaluation env)
-    :param suite: the suite (budget, architecture)
-    :param data: the dataset, an ``OfflineData``
-    :param eval_spec: gymnasium ``EnvSpec`` of the evaluation env
-    :param refs: reference scores (min, max) for the normalized score logged during training, or None
-    :param out_dir: folder of this run's logs
-    :param threads: torch threads of this run (1: steadier on shared cores, where torch's threads wait for each other)
-    :param verbose: 1 prints the SB3 logger's tables
-    """
-    import gymnasium as gym
-    import torch as th
-    from stable_baselines3.common.logger import configure
-    from stable_baselines3.common.monitor import Monitor
 
-    import sb3_adt.datasets  # noqa: F401  (registers sb3_adt/Stitch-v0 in this process)
-    from sb3_adt.common.evaluation import RewardFeedingEvalCallback
+def peers_available() -> bool:
+    """Whether d3rlpy (the peers' library) can be imported."""
+    import importlib.util
 
-    th.set_num_threads(threads)
-    dataset = suite.datasets[dataset_name]
-    result = RunResult(algorithm, dataset_name, dataset.dataset_id, seed, log_dir=out_dir)
-    start = time.time()
-    os.makedirs(out_dir, exist_ok=True)
-    cls = import_object(ALGORITHMS[algorithm].path)
-    eval_env = Monitor(gym.make(eval_spec))
-    # The model holds an env of its own only because SB3's callbacks require one; training never steps it.
-    model = cls(dataset=data, env=Monitor(gym.make(eval_spec)), **build_kwargs(suite, algorithm, dataset, seed))
-    model.set_logger(configure(out_dir, ["stdout", "csv", "json"] if verbose else ["csv", "json"]))
-    eval_env.reset(seed=10_000 + seed)
-    normalize = None if refs is None else (lambda r: 100.0 * (r - refs[0]) / (refs[1] - refs[0]))
-    freq = max(1, min(suite.eval_freq, suite.steps))
-    callback = RewardFeedingEvalCallback(
-        eval_env, n_eval_episodes=suite.n_eval_episodes, eval_freq=freq, log_path=out_dir, deterministic=True,
-        verbose=0, warn=False, normalize=normalize,
-    )  # fmt: skip
-    model.learn(suite.steps, callback=callback, log_interval=max(1, freq // 2))
-    if suite.steps % freq != 0:
-        callback.evaluate_now()
-    eval_env.close()
-    model.env.close()
-    result.steps = [int(s) for s in callback.evaluations_timesteps]
-    result.mean_returns = [float(np.mean(r)) for r in callback.evaluations_results]
-    result.final_returns = [float(r) for r in callback.evaluations_results[-1]]
-    result.final_return = result.mean_returns[-1]
-    result.wall_time_s = time.time() - start
-    return result
+    return importlib.util.find_spec("d3rlpy") is not None
 
 
 def _run_task(*args: Any, **kwargs: Any) -> RunResult:
     try:
-        return train_and_evaluate(*args, **kwargs)
+        result = train_and_evaluate(*args, **kwargs)
     except Exception as error:  # a failed run is reported in the results, it does not stop the grid
         import traceback
 
         algorithm, dataset_name, seed = args[:3]
         suite = args[3]
-        result = RunResult(algorithm, dataset_name, suite.datasets[dataset_name].dataset_id, seed)
+        result = RunResult(algorithm, dataset_name, suite.datasets[dataset_name].dataset_id, seed, log_dir=args[7])
         result.error = "".join(traceback.format_exception(error))[-2000:]
-        return result
+    # Written by the worker as soon as it ends, so that a grid stopped later keeps it (on a cluster without a
+    # shared disk the driver writes it again where the report reads it).
+    write_result(result, Path(args[7]))
+    return result
 
 
 def run_benchmark(
@@ -155,6 +83,8 @@ def run_benchmark(
     threads: int = 1,
     verbose: int = 0,
     progress: bool = True,
+    retry_failed: bool = False,
+    report_only: bool = False,
 ) -> list[RunResult]:
     """
     Run every (algorithm, dataset, seed) of a suite with the same budget through Ray, then write
@@ -164,7 +94,11 @@ def run_benchmark(
     flattened once, and shipped to the workers through Ray's object store, so a cluster needs no shared disk.
     Without Ray installed (it comes with the ``extra`` install) the runs go one after another in this process.
 
-    :param suite_name: ``"smoke"``, ``"quick"`` or ``"paper"``
+    Runs that already have a result under ``out`` are skipped, so that the same call continues an interrupted
+    grid; the report covers every result on disk and lists the runs still missing. The d3rlpy peers of a suite
+    run only when d3rlpy is installed (unless named in ``algorithms``, where their absence is an error).
+
+    :param suite_name: ``"smoke"``, ``"quick"``, ``"cpu"`` or ``"paper"``
     :param algorithms: algorithm names (default: the suite's)
     :param datasets: dataset names of the suite (default: all)
     :param seeds: number of seeds, 0..seeds-1 (default: the suite's)
@@ -175,7 +109,9 @@ def run_benchmark(
     :param threads: torch threads per run
     :param verbose: 1 prints each run's SB3 logger output (forwarded by Ray)
     :param progress: show a progress bar and a line per finished run
-    :return: the results
+    :param retry_failed: run again the runs whose result is a failure
+    :param report_only: run nothing, rebuild the report from the results on disk
+    :return: the results of the grid found on disk after running (finished now or earlier)
     """
     try:
         import ray
@@ -197,31 +133,55 @@ def run_benchmark(
     missing = [d for d in names if d not in suite.datasets]
     if missing:
         raise ValueError(f"Suite '{suite_name}' has no datasets {missing}; it has {sorted(suite.datasets)}")
+    if not peers_available():
+        named = [a for a in algorithms if ALGORITHMS[a].peer]
+        if named and algorithms != list(suite.algorithms):
+            from sb3_adt.benchmark.peers import import_d3rlpy
+
+            import_d3rlpy()  # raises the error that says how to install it
+        skipped_peers = named
+        algorithms = [a for a in algorithms if not ALGORITHMS[a].peer]
+    else:
+        skipped_peers = []
     n_seeds = suite.seeds if seeds is None else seeds
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
+    grid = [
+        (algorithm, name, seed)
+        for name in names
+        # Critic owners first (V-ADT before IQL, G-ADT before HIQL), so that the later ones find the shared critic.
+        for algorithm in sorted(algorithms, key=_schedule_order)
+        if algorithm_applies(algorithm, suite.datasets[name]) and not (
+            ALGORITHMS[algorithm].peer and suite.datasets[name].goal)
+        for seed in range(n_seeds)
+    ]  # fmt: skip
+    on_disk = {(r.algorithm, r.dataset, r.seed): r for r in load_results(out)}
+    jobs = [key for key in grid if key not in on_disk or (retry_failed and on_disk[key].error is not None)]
+    if report_only:
+        jobs = []
+    total = len(jobs)
+    if progress:
+        done = len(grid) - total
+        print(f"[benchmark] suite '{suite_name}': {len(grid)} runs in the grid, {done} with a result under "
+              f"{out.resolve()}, {total} to run", flush=True)  # fmt: skip
+        if skipped_peers:
+            print(f"[benchmark] d3rlpy is not installed: {skipped_peers} left out (make bench-deps)", flush=True)
+
     loaded: dict[str, tuple[Any, Any, tuple[float, float] | None]] = {}
-    for name in names:
+    for name in sorted({name for _, name, _ in jobs}, key=names.index):
         if progress:
             print(f"[benchmark] dataset {name}: {suite.datasets[name].dataset_id}", flush=True)
         loaded[name] = load_offline_data(suite.datasets[name])
 
-    jobs = [
-        (algorithm, name, seed, str((out / "runs" / algorithm / name / f"seed_{seed}").resolve()))
-        for name in names
-        for algorithm in algorithms
-        if algorithm_applies(algorithm, suite.datasets[name])
-        for seed in range(n_seeds)
-    ]
-    total = len(jobs)
-    if ray is not None and not ray.is_initialized():
+    critic_dir = str((out / "critics").resolve())
+    if jobs and ray is not None and not ray.is_initialized():
         if ray_address is not None:
             ray.init(address=ray_address, log_to_driver=verbose > 0 or progress)
         else:
             ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=verbose > 0)
     bar = None
-    if progress:
+    if progress and jobs:
         from tqdm.auto import tqdm
 
         if ray is None:
@@ -229,18 +189,22 @@ def run_benchmark(
             where += "they run in parallel)"
         else:
             where = f"on Ray ({ray.cluster_resources().get('CPU', 0):.0f} CPUs)"
-        print(f"[benchmark] suite '{suite_name}': {total} runs {where}, output {out.resolve()}", flush=True)
+        print(f"[benchmark] {total} runs {where}", flush=True)
         bar = tqdm(total=total, desc="runs", unit="run")
     results: list[RunResult] = []
     start = time.time()
 
     def finished(result: RunResult) -> None:
         results.append(result)
+        write_result(result, run_dir(out, result.algorithm, result.dataset, result.seed))
         if bar is not None:
             status = "FAILED" if result.error else f"return {result.final_return:.2f}"
             bar.write(f"[benchmark] {len(results)}/{total} {result.algorithm} on {result.dataset} seed "
                       f"{result.seed}: {status} ({result.wall_time_s:.0f} s)")  # fmt: skip
             bar.update(1)
+
+    def task_args(algorithm: str, name: str, seed: int) -> tuple[Any, ...]:
+        return (algorithm, name, seed, suite, *loaded[name], str(run_dir(out, algorithm, name, seed).resolve()))
 
     if ray is None:
         import torch as th
@@ -248,19 +212,20 @@ def run_benchmark(
         # torch's thread count is process-wide: the runs set it, and the caller gets its own back.
         caller_threads = th.get_num_threads()
         try:
-            for algorithm, name, seed, run_dir in jobs:
-                finished(_run_task(algorithm, name, seed, suite, *loaded[name], run_dir, threads=threads,
-                                   verbose=verbose))  # fmt: skip
+            for algorithm, name, seed in jobs:
+                finished(_run_task(*task_args(algorithm, name, seed), threads=threads, verbose=verbose,
+                                   critic_dir=critic_dir))  # fmt: skip
         finally:
             th.set_num_threads(caller_threads)
-    else:
+    elif jobs:
         remote = ray.remote(num_cpus=1)(_run_task)
         refs_in_store = {name: ray.put(value[0]) for name, value in loaded.items()}
-        pending = {
-            remote.remote(algorithm, name, seed, suite, refs_in_store[name], loaded[name][1], loaded[name][2], run_dir,
-                          threads=threads, verbose=verbose): (algorithm, name, seed)
-            for algorithm, name, seed, run_dir in jobs
-        }  # fmt: skip
+        pending = {}
+        for algorithm, name, seed in jobs:
+            args = list(task_args(algorithm, name, seed))
+            args[4] = refs_in_store[name]
+            pending[remote.remote(*args, threads=threads, verbose=verbose, critic_dir=critic_dir)] = (
+                algorithm, name, seed)  # fmt: skip
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             for task in done:
@@ -268,11 +233,22 @@ def run_benchmark(
                 finished(ray.get(task))
     if bar is not None:
         bar.close()
-    datasets_for_scores = {name: suite.datasets[name].dataset_id for name in names}
-    write_report(results, out, suite_name, datasets_for_scores, time.time() - start)
+    in_grid = set(grid)
+    all_results = [r for r in load_results(out) if (r.algorithm, r.dataset, r.seed) in in_grid]
+    have = {(r.algorithm, r.dataset, r.seed) for r in all_results}
+    missing_runs = [key for key in grid if key not in have]
+    write_report(all_results, out, suite_name, suite, time.time() - start, missing=missing_runs)
     if progress:
         print((out / "table.md").read_text(), flush=True)
-    return results
+    return all_results
+
+
+# Within a dataset: the critics' owners first, the critics' other users last, so that those find the critic trained.
+_FIRST, _LAST = ("vadt", "gadt"), ("iql", "hiql")
+
+
+def _schedule_order(algorithm: str) -> int:
+    return 0 if algorithm in _FIRST else 2 if algorithm in _LAST else 1
 
 
 def results_to_json(results: list[RunResult]) -> str:

@@ -26,6 +26,8 @@ class AlgorithmSpec:
     :param uses_critic: whether ``critic_steps`` applies
     :param uses_transformer: whether the suite's transformer architecture applies
     :param description: one line for the report
+    :param peer: an outside library's implementation (``path`` is then a function of
+        :mod:`sb3_adt.benchmark.peers`, run on the same data, budget and evaluation episodes)
     """
 
     path: str
@@ -34,6 +36,7 @@ class AlgorithmSpec:
     uses_critic: bool = True
     uses_transformer: bool = True
     description: str = ""
+    peer: bool = False
 
 
 #: The algorithms by name: V-ADT, its three ablations of section 5.2, the baselines, then G-ADT and HIQL.
@@ -58,10 +61,24 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     "hiql": AlgorithmSpec(
         "sb3_adt.hiql:HIQL", uses_transformer=False, description="HIQL: goal value, high and low MLP policies"
     ),
+    "d3rlpy-iql": AlgorithmSpec(
+        "sb3_adt.benchmark.peers:train_d3rlpy_iql",
+        uses_transformer=False,
+        peer=True,
+        description="d3rlpy's IQL on the same data (critic and actor trained jointly for critic_steps)",
+    ),
+    "d3rlpy-dt": AlgorithmSpec(
+        "sb3_adt.benchmark.peers:train_d3rlpy_dt",
+        uses_critic=False,
+        peer=True,
+        description="d3rlpy's DecisionTransformer on the same data and architecture",
+    ),
 }
 
 #: Algorithms that need goal-conditioned (dict observation) datasets.
 GOAL_ALGORITHMS = ("gadt", "hiql")
+#: Outside implementations, run when their library is installed (``make bench-deps``) on non-goal datasets.
+PEER_ALGORITHMS = ("d3rlpy-iql", "d3rlpy-dt")
 
 
 @dataclass(frozen=True)
@@ -74,6 +91,11 @@ class DatasetSpec:
     :param recipe_kwargs: arguments of the recipe (``dataset_id`` is added)
     :param domain: per-algorithm settings, keyed by algorithm family (``"vadt"``, ``"dt"``, ``"iql"``, ``"*"``)
     :param goal: whether observations are goal dicts
+    :param n_eval_episodes: evaluation episodes on this dataset's env (default: the suite's)
+    :param reward_normalization: ``"returns"`` scales the critic's rewards by ``1000 / (max - min)`` of the
+        dataset's episode returns, IQL's normalization for MuJoCo (the paper's critic follows IQL's settings)
+    :param paper: the paper's scores on the D4RL dataset of the same name (algorithm -> score), for orientation
+        only: other data, other budget
     """
 
     dataset_id: str
@@ -81,6 +103,9 @@ class DatasetSpec:
     recipe_kwargs: dict[str, Any] = field(default_factory=dict)
     domain: dict[str, dict[str, Any]] = field(default_factory=dict)
     goal: bool = False
+    n_eval_episodes: int | None = None
+    reward_normalization: str | None = None
+    paper: dict[str, float] = field(default_factory=dict)
 
     def settings(self, algorithm: str) -> dict[str, Any]:
         """The domain settings of one algorithm: the common ones, then its family's."""
@@ -115,8 +140,38 @@ _MAZE_DOMAIN = {
     "vadt": {"beta": 6.0, "value_prompt_scale": 1.0, "expectile": 0.9},
     "iql": {"beta": 10.0, "expectile": 0.9},
     "dt": {"return_scale": 0.01},
-    "gadt": {"reward_shift": 0.0, "critic_batch_size": 1024},
+    "gadt": {"reward_shift": 0.0, "critic_batch_size": 1024, "context_len": 10},
     "hiql": {"reward_shift": 0.0, "critic_batch_size": 1024},
+}
+
+
+# The CPU suite's MuJoCo settings: IQL's reward normalization for the critic (V-ADT and IQL alike, as in IQL and
+# in d3rlpy's IQL), which puts V(s) within about [0, 100]; the value prompt scale 0.01 then keeps the prompt near
+# the scale of the normalized state features (the paper's 0.001 is for raw rewards, where V reaches ~300).
+_MUJOCO_CPU_DOMAIN = {
+    "vadt": {"beta": 3.0, "value_prompt_scale": 0.01, "expectile": 0.7},
+    "iql": {"beta": 3.0, "expectile": 0.7},
+    "dt": {"return_scale": 0.001},
+}
+
+# The CPU suite's mazes: HIQL's critic at batch 1024 with 3 x 256 layers (its 3 x 512 triples the step time on a
+# CPU) and one subgoal horizon k = 25 for G-ADT and HIQL, so that both stand on the same pretrained critic.
+_MAZE_CPU_DOMAIN = {
+    **_MAZE_DOMAIN,
+    "gadt": {**_MAZE_DOMAIN["gadt"], "critic_net_arch": [256, 256, 256], "way_steps": 25},
+    "hiql": {**_MAZE_DOMAIN["hiql"], "critic_net_arch": [256, 256, 256], "way_steps": 25},
+}
+
+#: The paper's scores (Tables 1 and 2: IQL, DT, V-ADT, HIQL, G-ADT) on the D4RL datasets named like ours. For
+#: PointMaze the paper has none: AntMaze's maze of the same size is given.
+_PAPER = {
+    "hopper-medium-replay": {"iql": 94.7, "dt": 43.3, "vadt": 83.5},
+    "walker2d-medium-replay": {"iql": 73.8, "dt": 58.9, "vadt": 86.3},
+    "halfcheetah-medium-replay": {"iql": 44.2, "dt": 35.4, "vadt": 42.8},
+    "hopper-medium-expert": {"iql": 91.5, "dt": 100.6, "vadt": 101.6},
+    "walker2d-medium-expert": {"iql": 109.6, "dt": 89.6, "vadt": 112.1},
+    "pointmaze-medium": {"iql": 70.0, "dt": 0.0, "vadt": 52.6, "hiql": 87.0, "gadt": 83.4},
+    "pointmaze-large": {"iql": 47.5, "dt": 0.0, "vadt": 36.4, "hiql": 81.2, "gadt": 65.4},
 }
 
 
@@ -138,6 +193,21 @@ def _mujoco(env: str, level: str, n_episodes: int, tag: str = "") -> DatasetSpec
 def _pointmaze(maze: str, n_steps: int, tag: str = "") -> DatasetSpec:
     return DatasetSpec(f"bench/pointmaze-{maze}{tag}-v0", "sb3_adt.datasets.pointmaze:make_pointmaze_dataset",
                        {"maze": maze, "n_steps": n_steps}, _MAZE_DOMAIN, goal=True)  # fmt: skip
+
+
+def _cpu_mujoco(env: str, level: str) -> DatasetSpec:
+    # medium-expert: 100 medium then 100 expert episodes (about 0.1-0.2M steps, a tenth of D4RL's).
+    return DatasetSpec(f"bench/{env}-{level}-cpu-v0", "sb3_adt.datasets.mujoco:make_mujoco_dataset",
+                       {"env": env, "level": level, "n_episodes": 100}, _MUJOCO_CPU_DOMAIN,
+                       reward_normalization="returns", paper=_PAPER[f"{env}-{level}"])  # fmt: skip
+
+
+def _cpu_pointmaze(maze: str, episode_length: int) -> DatasetSpec:
+    # Half a million steps in episodes of 600 / 800 steps: long enough to cross the maze, short enough that
+    # reaching a far goal takes stitching pieces of several episodes.
+    return DatasetSpec(f"bench/pointmaze-{maze}-cpu-v0", "sb3_adt.datasets.pointmaze:make_pointmaze_dataset",
+                       {"maze": maze, "n_steps": 500_000, "episode_length": episode_length}, _MAZE_CPU_DOMAIN,
+                       goal=True, n_eval_episodes=30, paper=_PAPER[f"pointmaze-{maze}"])  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -201,6 +271,30 @@ SUITES: dict[str, Suite] = {
         transformer={"d_model": 64, "n_layers": 2},
         mlp={"net_arch": [256, 256]},
         description="< 40 minutes on 2 cores, one seed: V-ADT, DT, IQL and the three ablations on two small tasks",
+    ),
+    "cpu": Suite(
+        datasets={
+            **{
+                f"{env}-medium-replay": _cpu_mujoco(env, "medium-replay")
+                for env in ("hopper", "walker2d", "halfcheetah")
+            },
+            **{f"{env}-medium-expert": _cpu_mujoco(env, "medium-expert") for env in ("hopper", "walker2d")},
+            "pointmaze-medium": _cpu_pointmaze("medium", 600),
+            "pointmaze-large": _cpu_pointmaze("large", 800),
+            "stitch": _stitch("bench/stitch-v0", 200),
+        },
+        algorithms=_CORE + GOAL_ALGORITHMS + PEER_ALGORITHMS,
+        steps=3000,
+        critic_steps=20_000,
+        eval_freq=1000,
+        n_eval_episodes=10,
+        common={"batch_size": 64, "critic_batch_size": 256, "warmup_steps": 300, "context_len": 20},
+        transformer={"d_model": 128, "n_layers": 3, "n_heads": 1, "dropout": 0.1},
+        mlp={"net_arch": [256, 256]},
+        seeds=3,
+        description="about 5 hours on 2 cores over several sittings (resumable), 3 seeds: the paper's architecture "
+        "at a CPU budget on MuJoCo medium-replay / medium-expert, PointMaze and the stitch task, with d3rlpy's "
+        "IQL and DT on the same data",
     ),
     "paper": Suite(
         datasets={

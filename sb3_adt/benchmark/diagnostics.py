@@ -1,0 +1,102 @@
+"""
+What a critic-based run learned, measured on its own dataset: the critic's V against the discounted Monte Carlo
+returns, the advantages Q - V, the AWR weights' effective sample share and the prompt's scale next to the state's.
+
+When an expected ordering of the benchmark does not hold, these numbers tell a critic that did not learn (V far
+from the returns), weights that carry no signal (an ESS near 1: behavior cloning) or a few rows (an ESS near 0),
+and a prompt too small to steer the transformer apart.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+
+from sb3_adt.common.datasets import OfflineData
+from sb3_adt.common.losses import effective_sample_share
+from sb3_adt.common.relabel import CHUNK_ROWS, dataset_tensors
+
+
+def discounted_returns(data: OfflineData, rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """
+    The discounted return from each row to its episode's end, ``G_t = r_t + gamma * G_{t+1}``.
+
+    Episodes cut by a time limit stop there, so their last rows' returns are lower than the value of the states
+    (which would go on): compare on rows far from a truncation, see :func:`critic_diagnostics`.
+
+    :param data: the dataset
+    :param rewards: the rewards the critic was trained on (scaled and shifted), one per row
+    :param gamma: discount factor
+    :return: ``G``, one per row
+    """
+    returns = np.zeros(len(rewards), dtype=np.float64)
+    for start, length in zip(data.episode_starts, data.episode_lengths, strict=True):
+        running = 0.0
+        for row in range(start + length - 1, start - 1, -1):
+            running = rewards[row] + gamma * running
+            returns[row] = running
+    return returns
+
+
+def _quantiles(values: np.ndarray) -> dict[str, float]:
+    q = np.quantile(values, [0.05, 0.5, 0.95])
+    return {"mean": float(values.mean()), "std": float(values.std()), "p05": float(q[0]), "p50": float(q[1]),
+            "p95": float(q[2])}  # fmt: skip
+
+
+def critic_diagnostics(model: Any) -> dict[str, Any]:
+    """
+    Diagnostics of a model with an embedded IQL critic (V-ADT, IQL) on its dataset.
+
+    - ``v_vs_mc``: V(s) against the discounted Monte Carlo return of the behavior, on rows whose episode ends by
+      termination or lies more than ``3 / (1 - gamma)`` steps before a truncation. IQL's V with an expectile above
+      0.5 estimates the best in-sample value, so it should lie at or above the behavior's return and correlate
+      with it; ``corr`` near 0 means the critic learned nothing.
+    - ``advantage``: Q(s, a) - V(s) over every row, and ``beta * advantage``, the exponent of the AWR weight.
+    - ``weights``: the effective sample share of the AWR weights ``(sum w)^2 / (n sum w^2)`` (1: plain behavior
+      cloning, near 0: a handful of rows) and the share of clipped weights.
+    - ``prompt`` (V-ADT): the prompt ``V(s) * value_prompt_scale`` next to the normalized state features (std 1).
+
+    :param model: a trained (or critic-pretrained) ``VADT`` or ``IQL`` with its dataset
+    :return: the numbers, JSON-friendly
+    """
+    data = model._require_data()
+    policy = model.policy
+    critic = policy.critic
+    states, _, actions = dataset_tensors(data, policy, model.device)
+    with th.no_grad():
+        values, advantages = [], []
+        for i in range(0, len(states), CHUNK_ROWS):
+            s, a = states[i : i + CHUNK_ROWS], actions[i : i + CHUNK_ROWS]
+            values.append(critic.value(s))
+            advantages.append(critic.advantage(s, a))
+        v = th.cat(values).cpu().numpy().astype(np.float64)
+        adv = th.cat(advantages)
+    rewards = data.rewards * model.reward_scale + model.reward_shift
+    mc = discounted_returns(data, rewards, model.gamma)
+    horizon = round(3.0 / (1.0 - model.gamma))
+    ends_truncated = np.repeat(data.truncations[data.episode_starts + data.episode_lengths - 1], data.episode_lengths)
+    steps_to_end = np.repeat(data.episode_starts + data.episode_lengths, data.episode_lengths) - np.arange(len(v))
+    rows = ~ends_truncated | (steps_to_end > horizon)
+    out: dict[str, Any] = {"rows": int(len(v)), "mc_rows": int(rows.sum())}
+    if rows.sum() > 1:
+        out["v_vs_mc"] = {
+            "corr": float(np.corrcoef(v[rows], mc[rows])[0, 1]),
+            "v_mean": float(v[rows].mean()), "mc_mean": float(mc[rows].mean()),
+            "v_minus_mc_mean": float((v[rows] - mc[rows]).mean()),
+            "v_above_mc_frac": float((v[rows] >= mc[rows]).mean()),
+        }  # fmt: skip
+    beta = float(getattr(model, "beta", 1.0))
+    clip = float(getattr(model, "weight_clip", 100.0))
+    weights = th.clamp(th.exp(beta * adv), max=clip)
+    out["advantage"] = _quantiles(adv.cpu().numpy().astype(np.float64))
+    out["beta_advantage_std"] = float(beta * adv.std().item())
+    out["weights"] = {"ess": effective_sample_share(weights), "clipped_frac": float((weights >= clip).float().mean())}
+    scale = getattr(model, "value_prompt_scale", None)
+    if scale is not None:
+        prompt = v * scale
+        out["prompt"] = {"scale": float(scale), **_quantiles(prompt)}
+    out["value"] = _quantiles(v)
+    return out

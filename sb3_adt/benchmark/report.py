@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from sb3_adt.plots import algorithm_order as _algorithm_order
+
 
 def normalized_scores(dataset_id: str, returns: np.ndarray) -> np.ndarray | None:
     """``100 * minari.get_normalized_score``, or None when the dataset carries no reference scores."""
@@ -183,58 +185,13 @@ def diagnostics_table(results: list[Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-_ORDER = [
-    "vadt",
-    "gadt",
-    "dt",
-    "iql",
-    "hiql",
-    "d3rlpy-dt",
-    "d3rlpy-iql",
-    "vadt-noprompt",
-    "vadt-regression",
-    "vadt-3tokens",
-]
-
-
-def _algorithm_order(name: str) -> tuple[int, str]:
-    return (_ORDER.index(name) if name in _ORDER else len(_ORDER), name)
-
-
 def plot_curves(results: list[Any], path: Path, suite: str) -> None:
-    """One panel per dataset, one curve per algorithm: mean over seeds, shaded ± std, against gradient steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
+    """One panel per dataset, one curve per algorithm: :func:`sb3_adt.plots.plot_learning_curves`."""
     import matplotlib.pyplot as plt
 
-    datasets = sorted({r.dataset for r in results})
-    n = max(1, len(datasets))
-    cols = min(3, n)
-    rows = math.ceil(n / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.6 * rows), squeeze=False)
-    for ax, dataset in zip(axes.flat, datasets, strict=False):
-        runs = [r for r in results if r.dataset == dataset and not r.error and r.steps]
-        use_norm = all(r.normalized for r in runs)
-        for algorithm in sorted({r.algorithm for r in runs}, key=_algorithm_order):
-            curves = [(r.steps, r.normalized if use_norm else r.mean_returns) for r in runs if r.algorithm == algorithm]
-            length = min(len(c[0]) for c in curves)
-            steps = np.asarray(curves[0][0][:length])
-            values = np.asarray([c[1][:length] for c in curves], dtype=np.float64)
-            mean, std = values.mean(0), values.std(0)
-            (line,) = ax.plot(steps, mean, marker="o", markersize=3, label=algorithm)
-            ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
-        ax.set_title(dataset)
-        ax.set_xlabel("gradient steps")
-        ax.set_ylabel("normalized score" if use_norm else "return")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    for ax in list(axes.flat)[len(datasets) :]:
-        ax.axis("off")
-    fig.suptitle(f"sb3_adt benchmark: suite {suite}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    from sb3_adt.plots import plot_learning_curves
+
+    plt.close(plot_learning_curves(results, path, title=f"sb3_adt benchmark: suite {suite}"))
 
 
 def write_results_page(out: Path, page: Path, suite: str, command: str) -> None:

@@ -257,6 +257,8 @@ def train_and_evaluate(
 
             result.diagnostics["train_weights_ess"] = effective_sample_share(sampler.weights)
         model.env.close()
+        # The trained model, for pictures and further evaluation (sb3_adt.plots, evaluate_policy on a load).
+        model.save(Path(out_dir) / "model.zip")
         result.steps = [int(s) for s in callback.evaluations_timesteps]
         result.mean_returns = [float(np.mean(r)) for r in callback.evaluations_results]
         returns = callback.evaluations_results

@@ -12,13 +12,13 @@ BENCH_ARGS ?=
 # Kitchen's env needs mujoco < 3.12 (the `kitchen` extra): its tests also run in a venv of their own.
 KITCHEN_VENV ?= .venv-kitchen
 
-.PHONY: install demo test test-slow test-kitchen lint bench bench-deps clean
+.PHONY: install demo test test-slow test-kitchen lint typecheck docs wheel-smoke bench bench-deps clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet $(TORCH_INSTALL)
-	$(PY) -m pip install --quiet -e ".[tests,extra]"
+	$(PY) -m pip install --quiet -e ".[tests,extra,onnx]"
 	touch $@
 
 install: $(VENV)/.installed
@@ -47,6 +47,18 @@ lint: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
+typecheck: install
+	$(VENV)/bin/mypy
+
+# The documentation site, warnings as errors (its code blocks run in tests/test_docs.py).
+docs: install
+	$(PY) -m pip install --quiet -e ".[docs]"
+	$(PY) -m sphinx -W --keep-going -q -b html docs docs/_build/html
+
+# Build the wheel, install it in a fresh venv and run the entry points from outside the checkout.
+wheel-smoke: install
+	PYTHON=$(PYTHON) TORCH_INSTALL="$(TORCH_INSTALL)" .ci/wheel_smoke.sh
+
 bench: install
 	$(PY) benchmarks/bench_training.py $(BENCH_ARGS)
 
@@ -57,4 +69,4 @@ bench-deps: install
 	$(PY) -m pip install --quiet gym structlog colorama dataclasses-json scikit-learn
 
 clean:
-	rm -rf $(VENV) $(KITCHEN_VENV) *.egg-info
+	rm -rf $(VENV) $(KITCHEN_VENV) *.egg-info build dist docs/_build

@@ -13,6 +13,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import cast
 
 import minari
 import numpy as np
@@ -74,7 +75,8 @@ def main(argv: list[str] | None = None) -> float | None:
     train_time = time.time() - start
 
     env = make_vec_env(lambda: dataset.recover_environment(eval_env=True), n_envs=4, seed=args.seed + 1000)
-    mean, std = evaluate_policy(model, env, n_eval_episodes=args.episodes)
+    # Without return_episode_rewards, SB3's evaluate_policy returns the mean and std.
+    mean, std = cast(tuple[float, float], evaluate_policy(model, env, n_eval_episodes=args.episodes))
     out = Path(args.out) / time.strftime("vadt-%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=False)
     model.save(out / "vadt.zip")

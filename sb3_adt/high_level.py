@@ -6,6 +6,8 @@ and the prompts that need no critic are in :mod:`sb3_adt.common.prompts`.
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch as th
 
 from sb3_adt.common.prompts import HighLevelPolicy
@@ -83,5 +85,6 @@ class SubgoalPrompt(HighLevelPolicy):
         if goals is None or (self.prompt_space == "goal" and achieved_goals is None):
             raise ValueError("The subgoal prompt needs the normalized desired goal (and, in the goal space, achieved).")
         observations = states[..., : self.observation_dim]
-        here = observations if self.prompt_space == "observation" else achieved_goals
+        # In the goal space, achieved_goals is not None (checked above).
+        here = observations if self.prompt_space == "observation" else cast(th.Tensor, achieved_goals)
         return here + self.critic.subgoal_jump(observations, goals)

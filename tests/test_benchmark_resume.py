@@ -148,3 +148,21 @@ def test_peers_without_d3rlpy_say_how_to_install_it(smoke_root, monkeypatch):
     monkeypatch.setattr("sb3_adt.benchmark.runner.peers_available", lambda: False)
     with pytest.raises(ImportError, match="make bench-deps"):
         run_benchmark("smoke", ["d3rlpy-iql"], ["stitch"], seeds=1, out=smoke_root / "out", progress=False)
+
+
+def test_the_results_page_keeps_the_notes_written_below_its_marker(smoke_root, monkeypatch):
+    import sys
+
+    from sb3_adt.benchmark.report import NOTES_MARKER, write_results_page
+
+    monkeypatch.setitem(sys.modules, "ray", None)
+    out = smoke_root / "out"
+    _run(out)
+    page = smoke_root / "RESULTS.md"
+    write_results_page(out, page, "smoke", "python -m sb3_adt.benchmark --suite smoke")
+    text = page.read_text()
+    assert "| stitch |" in text and "python -m sb3_adt.benchmark --suite smoke" in text and "torch" in text
+    assert (smoke_root / "docs" / "results" / "smoke_learning_curves.png").stat().st_size > 1000
+    page.write_text(text + "\nV-ADT is ahead here because of X.\n")
+    write_results_page(out, page, "smoke", "python -m sb3_adt.benchmark --suite smoke")
+    assert page.read_text().split(NOTES_MARKER, 1)[1].strip() == "V-ADT is ahead here because of X."

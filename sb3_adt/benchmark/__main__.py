@@ -6,6 +6,7 @@ import argparse
 import os
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -69,8 +70,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         from sb3_adt.benchmark.report import write_results_page
 
         command = "python -m sb3_adt.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
-        write_results_page(args.out or os.path.join("benchmark_results", args.suite), args.results_md, args.suite,
-                           command.replace(" --report-only", ""))  # fmt: skip
+        out = Path(args.out or os.path.join("benchmark_results", args.suite))
+        write_results_page(out, Path(args.results_md), args.suite, command.replace(" --report-only", ""))
     failed = [r for r in results if r.error]
     for r in failed:
         print(f"[benchmark] {r.algorithm} on {r.dataset} seed {r.seed} failed:\n{r.error}", file=sys.stderr)

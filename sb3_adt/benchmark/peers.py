@@ -64,7 +64,7 @@ class D3rlpyPolicy:
 
     def __init__(self, algo: Any, target_return: float | None = None) -> None:
         self.algo, self.target_return = algo, target_return
-        self.wrapper = None
+        self.wrapper: Any = None
 
     def predict(
         self,

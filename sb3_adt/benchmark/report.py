@@ -64,7 +64,8 @@ def write_report(
         curve = normalized_scores(result.dataset_id, np.asarray(result.mean_returns))
         if curve is not None:
             result.normalized = [float(x) for x in curve]
-            result.final_normalized = float(np.mean(normalized_scores(result.dataset_id, result.final_returns)))
+            final = normalized_scores(result.dataset_id, np.asarray(result.final_returns))
+            result.final_normalized = None if final is None else float(np.mean(final))
     results = sorted(results, key=lambda r: (r.dataset, r.algorithm, r.seed))
     (out / "results.json").write_text(json.dumps([asdict(r) for r in results], indent=1))
     with open(out / "results.csv", "w", newline="") as f:
@@ -165,7 +166,7 @@ def diagnostics_table(results: list[Any]) -> str:
     ]
 
     def mean(items: list[dict[str, Any]], *path: str) -> float:
-        values = []
+        values: list[float] = []
         for item in items:
             for key in path:
                 item = item.get(key, {}) if isinstance(item, dict) else {}
@@ -204,6 +205,8 @@ def write_results_page(out: Path, page: Path, suite: str, command: str) -> None:
     :param page: the markdown file to write
     :param suite: suite name
     :param command: the command that produced (and continues) the grid
+
+    Everything after the line ``<!-- notes -->`` in an existing page (the analysis written by hand) is kept.
     """
     import datetime
     import os
@@ -244,4 +247,11 @@ def write_results_page(out: Path, page: Path, suite: str, command: str) -> None:
         f"![learning curves]({figure.relative_to(page.parent).as_posix()})",
         "",
     ]
-    page.write_text("\n".join(text))
+    notes = NOTES_MARKER + "\n"
+    if page.exists() and NOTES_MARKER in page.read_text():
+        notes = NOTES_MARKER + page.read_text().split(NOTES_MARKER, 1)[1]
+    page.write_text("\n".join(text) + "\n" + notes)
+
+
+#: The line of a results page after which the text written by hand survives a regeneration.
+NOTES_MARKER = "<!-- notes -->"

@@ -113,6 +113,7 @@ def run_benchmark(
     :param report_only: run nothing, rebuild the report from the results on disk
     :return: the results of the grid found on disk after running (finished now or earlier)
     """
+    ray: Any
     try:
         import ray
     except ImportError:
@@ -227,8 +228,8 @@ def run_benchmark(
             pending[remote.remote(*args, threads=threads, verbose=verbose, critic_dir=critic_dir)] = (
                 algorithm, name, seed)  # fmt: skip
         while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            for task in done:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for task in ready:
                 pending.pop(task)
                 finished(ray.get(task))
     if bar is not None:

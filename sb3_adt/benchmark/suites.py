@@ -156,7 +156,7 @@ _MUJOCO_CPU_DOMAIN = {
 
 # The CPU suite's mazes: HIQL's critic at batch 1024 with 3 x 256 layers (its 3 x 512 triples the step time on a
 # CPU) and one subgoal horizon k = 25 for G-ADT and HIQL, so that both stand on the same pretrained critic.
-_MAZE_CPU_DOMAIN = {
+_MAZE_CPU_DOMAIN: dict[str, dict[str, Any]] = {
     **_MAZE_DOMAIN,
     "gadt": {**_MAZE_DOMAIN["gadt"], "critic_net_arch": [256, 256, 256], "way_steps": 25},
     "hiql": {**_MAZE_DOMAIN["hiql"], "critic_net_arch": [256, 256, 256], "way_steps": 25},

@@ -113,7 +113,7 @@ def pretrain_or_load_critic(model: Any, cache_dir: str | os.PathLike, dataset_id
     while not path.exists() and not _take_lock(lock):
         time.sleep(5.0)
     if path.exists():
-        state = th.load(path, map_location=model.device)
+        state = th.load(path, map_location=model.device, weights_only=True)
         missing = set(keys) - set(state)
         if missing:
             raise ValueError(f"The cached critic {path} lacks {sorted(missing)[:3]}; delete it to retrain it.")

@@ -6,7 +6,7 @@ import os
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeGuard
 
 import minari
 import numpy as np
@@ -32,12 +32,12 @@ class DatasetNotFoundError(FileNotFoundError):
     """A Minari dataset id that is not present in the local Minari storage."""
 
 
-def is_goal_space(observation_space: spaces.Space) -> bool:
+def is_goal_space(observation_space: spaces.Space) -> TypeGuard[spaces.Dict]:
     """Whether ``observation_space`` is a goal-env dict (``observation``, ``achieved_goal``, ``desired_goal``)."""
     return isinstance(observation_space, spaces.Dict) and all(k in observation_space.spaces for k in GOAL_KEYS)
 
 
-def is_nested_goal_space(observation_space: spaces.Space) -> bool:
+def is_nested_goal_space(observation_space: spaces.Space) -> TypeGuard[spaces.Dict]:
     """Whether a goal dict has a part that is itself a dict (Kitchen's goals map each task to a Box)."""
     if not is_goal_space(observation_space):
         return False
@@ -246,9 +246,9 @@ class OfflineData:
             states = np.concatenate([parts[k] for k in STATE_KEYS], axis=1)
             next_states = np.concatenate([next_parts[k] for k in STATE_KEYS], axis=1)
         else:
-            raw = _concat_rows([ep["observations"] for ep in episodes])
-            _check_finite(ds.id, "observations", raw, obs_episode, ids)
-            states, next_states = raw[obs_rows], raw[obs_rows + 1]
+            flat = _concat_rows([ep["observations"] for ep in episodes])
+            _check_finite(ds.id, "observations", flat, obs_episode, ids)
+            states, next_states = flat[obs_rows], flat[obs_rows + 1]
             parts, next_parts = {}, {}
         actions = column("actions", np.float32)
         rewards = column("rewards", np.float32).reshape(n_steps)

@@ -13,7 +13,7 @@ import inspect
 import os
 import warnings
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal, cast, overload
 
 import gymnasium as gym
 import numpy as np
@@ -28,6 +28,49 @@ def predict_takes_rewards(model: Any) -> bool:
         return "rewards" in inspect.signature(model.predict).parameters
     except (TypeError, ValueError):
         return False
+
+
+@overload
+def evaluate_policy(
+    model: Any,
+    env: gym.Env | VecEnv,
+    n_eval_episodes: int = ...,
+    deterministic: bool = ...,
+    render: bool = ...,
+    callback: Callable[[dict[str, Any], dict[str, Any]], None] | None = ...,
+    reward_threshold: float | None = ...,
+    return_episode_rewards: Literal[False] = ...,
+    warn: bool = ...,
+) -> tuple[float, float]: ...
+
+
+@overload
+def evaluate_policy(
+    model: Any,
+    env: gym.Env | VecEnv,
+    n_eval_episodes: int = ...,
+    deterministic: bool = ...,
+    render: bool = ...,
+    callback: Callable[[dict[str, Any], dict[str, Any]], None] | None = ...,
+    reward_threshold: float | None = ...,
+    *,
+    return_episode_rewards: Literal[True],
+    warn: bool = ...,
+) -> tuple[list[float], list[int]]: ...
+
+
+@overload
+def evaluate_policy(
+    model: Any,
+    env: gym.Env | VecEnv,
+    n_eval_episodes: int = ...,
+    deterministic: bool = ...,
+    render: bool = ...,
+    callback: Callable[[dict[str, Any], dict[str, Any]], None] | None = ...,
+    reward_threshold: float | None = ...,
+    return_episode_rewards: bool = ...,
+    warn: bool = ...,
+) -> tuple[float, float] | tuple[list[float], list[int]]: ...
 
 
 def evaluate_policy(
@@ -102,8 +145,9 @@ def evaluate_policy(
                 # Monitor reports only the end of a whole episode (e.g. not a lost life under Atari wrappers).
                 running_returns[i], running_lengths[i] = 0.0, 0
                 continue
-            episode_returns.append(float(episode["r"]) if monitored else float(running_returns[i]))
-            episode_lengths.append(int(episode["l"]) if monitored else int(running_lengths[i]))
+            monitor_episode = cast(dict[str, Any], episode)  # not None when monitored (checked above)
+            episode_returns.append(float(monitor_episode["r"]) if monitored else float(running_returns[i]))
+            episode_lengths.append(int(monitor_episode["l"]) if monitored else int(running_lengths[i]))
             counts[i] += 1
             running_returns[i], running_lengths[i] = 0.0, 0
         episode_starts = np.asarray(dones, dtype=bool)
@@ -153,7 +197,7 @@ class RewardFeedingEvalCallback(EvalCallback):
             self.evaluations_timesteps.append(self.num_timesteps)
             self.evaluations_results.append(returns)
             self.evaluations_length.append(lengths)
-            extra = {"successes": self.evaluations_successes} if self._is_success_buffer else {}
+            extra: dict[str, Any] = {"successes": self.evaluations_successes} if self._is_success_buffer else {}
             if self._is_success_buffer:
                 self.evaluations_successes.append(self._is_success_buffer)
             np.savez(

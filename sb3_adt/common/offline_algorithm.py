@@ -4,21 +4,23 @@ from __future__ import annotations
 
 import io
 import math
+import os
 import pathlib
 import time
 from collections.abc import Iterable
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal, TypeVar, cast
 
 import minari
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import configure_logger
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
-from sb3_adt.common import callbacks, save_util
+from sb3_adt.common import callbacks, export, save_util
 from sb3_adt.common.datasets import LEGACY_STATE_KEYS, OfflineData
 from sb3_adt.common.losses import weighted_regression
 from sb3_adt.common.policies import HierarchicalTransformerPolicy
@@ -78,6 +80,7 @@ class OfflineAlgorithm(BaseAlgorithm):
     """
 
     policy: HierarchicalTransformerPolicy
+    policy_class: type[HierarchicalTransformerPolicy]
     # The random state read by ``load``, applied by the next ``learn`` (see _get_rng_state).
     _pending_rng_state: dict | None = None
     # Policy arguments that rebuild the layout of a zip saved by an older sb3_adt (set by ``load``, saved again).
@@ -175,7 +178,7 @@ class OfflineAlgorithm(BaseAlgorithm):
         self.set_random_seed(self.seed)
         self.policy = self.policy_class(
             self.observation_space,
-            self.action_space,
+            cast(spaces.Box, self.action_space),  # check_spaces refuses any other action space
             self.lr_schedule,
             **{**self._policy_kwargs(), **self._legacy_policy_kwargs, **self.policy_kwargs},
         ).to(self.device)
@@ -272,6 +275,16 @@ class OfflineAlgorithm(BaseAlgorithm):
             return self._pending_rng_state  # Loaded and not trained since.
         return save_util.training_rng_state(self.device, self._segment_sampler)
 
+    def export_onnx(self, path: str | os.PathLike) -> str:
+        """
+        Export the inference step (high-level prompt, window update, last token of the low level) as ONNX, for
+        :class:`sb3_adt.onnx.OnnxPolicy` (onnxruntime) or any ONNX runtime; see :mod:`sb3_adt.common.export`.
+
+        :param path: the ``.onnx`` file to write
+        :return: the path written
+        """
+        return export.export_onnx(self.policy, path)
+
     @classmethod
     def load(  # type: ignore[override]
         cls: type[SelfOfflineAlgorithm],
@@ -322,7 +335,7 @@ class OfflineAlgorithm(BaseAlgorithm):
 
     # ---- hooks of the concrete algorithms ------------------------------------------------------------------
 
-    def _critic_update(self, sampler: TransitionSampler) -> dict[str, float]:
+    def _critic_update(self, sampler: TransitionSampler) -> dict[str, th.Tensor]:
         """One gradient step of the embedded critic."""
         return {}
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import warnings
-from typing import Any
+from typing import Any, Protocol, cast
 
 import numpy as np
 import torch as th
@@ -17,6 +17,12 @@ from sb3_adt.common.optim import make_optimizer
 from sb3_adt.common.prompts import HighLevelPolicy
 from sb3_adt.common.transformer import CausalTransformer
 from sb3_adt.common.validation import check_range
+
+
+class _RewardPrompt(Protocol):
+    """A high-level policy with ``uses_rewards``: its next prompt is the previous one less the rewards received."""
+
+    def decrement(self, previous: th.Tensor, rewards: th.Tensor) -> th.Tensor: ...
 
 
 class ContextOwner:
@@ -176,7 +182,7 @@ class HierarchicalTransformerPolicy(BasePolicy):
             embedding_norm=embedding_norm,
             context_actions=context_actions,
         )
-        self._arch = dict(
+        self._arch: dict[str, Any] = dict(
             d_model=d_model, n_layers=n_layers, n_heads=n_heads, context_len=context_len, max_timestep=max_timestep,
             dropout=dropout, tokens_per_step=tokens_per_step, weight_decay=weight_decay, critic_kwargs=critic_kwargs,
             state_keys=self.state_keys, embedding_norm=embedding_norm, optimizer_class=optimizer_class,
@@ -188,6 +194,9 @@ class HierarchicalTransformerPolicy(BasePolicy):
 
     #: The state of goal dict observations when ``state_keys`` is not given.
     default_state_keys: tuple[str, ...] = STATE_KEYS
+    # Buffers registered in __init__ (nn.Module's __getattr__ types them as ``Tensor | Module``).
+    state_mean: th.Tensor
+    state_std: th.Tensor
 
     def make_critic(self, **critic_kwargs: Any) -> nn.Module | None:
         """The embedded critic (None for a critic-free policy such as DT's)."""
@@ -227,9 +236,10 @@ class HierarchicalTransformerPolicy(BasePolicy):
     def obs_to_state(self, obs: PyTorchObs) -> th.Tensor:
         """Normalized flat state of a batch of observations."""
         if is_goal_space(self.observation_space):
-            state = th.cat([obs[key].flatten(1) for key in self.state_keys], dim=-1)
+            obs_dict = cast(dict[str, th.Tensor], obs)
+            state = th.cat([obs_dict[key].flatten(1) for key in self.state_keys], dim=-1)
         else:
-            state = obs.flatten(1)
+            state = cast(th.Tensor, obs).flatten(1)
         return self.normalize(state.float())
 
     def forward(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
@@ -276,6 +286,7 @@ class HierarchicalTransformerPolicy(BasePolicy):
         observation space (whose errors say what was expected); also the number of envs and whether a batch came.
         """
         space = self.observation_space
+        obs: PyTorchObs
         if isinstance(space, spaces.Dict):
             if not isinstance(observation, dict):
                 raise ValueError(
@@ -296,24 +307,25 @@ class HierarchicalTransformerPolicy(BasePolicy):
                     "hold one observation, or a batch of the same n_envs."
                 )
             n = next(iter(batched.values()))
-            obs = {key: th.as_tensor(array, device=device).reshape(n or 1, *space[key].shape)
+            obs = {key: th.as_tensor(array, device=device).reshape(n or 1, *cast(tuple[int, ...], space[key].shape))
                    for key, array in arrays.items()}  # fmt: skip
         else:
             if isinstance(observation, dict):
                 raise ValueError(f"predict() got a dict observation, but the observation space is {space}.")
             array = np.asarray(observation, dtype=np.float32)
             n = self._batch_dims(array, space, "the observation")
-            obs = th.as_tensor(array, device=device).reshape(n or 1, *space.shape)
+            obs = th.as_tensor(array, device=device).reshape(n or 1, *cast(tuple[int, ...], space.shape))
         return obs, n or 1, n is not None
 
     @staticmethod
     def _batch_dims(array: np.ndarray, space: spaces.Space, name: str) -> int | None:
         """The batch size of an observation array (None for a single observation); an error for a wrong shape."""
-        if array.shape == space.shape:
+        shape = cast(tuple[int, ...], space.shape)
+        if array.shape == shape:
             return None
-        if array.ndim == len(space.shape) + 1 and array.shape[1:] == space.shape:
+        if array.ndim == len(shape) + 1 and array.shape[1:] == shape:
             return array.shape[0]
-        dims = ", ".join(map(str, space.shape))
+        dims = ", ".join(map(str, shape))
         raise ValueError(
             f"predict() got {name} of shape {array.shape}, but the observation space is {space}: pass one "
             f"observation of shape {space.shape} or a batch of shape (n_envs, {dims})."
@@ -341,7 +353,7 @@ class HierarchicalTransformerPolicy(BasePolicy):
 
     @staticmethod
     def _per_env(values: Any, n_envs: int, name: str, dtype: type) -> np.ndarray:
-        array = np.asarray(values, dtype=dtype)
+        array: np.ndarray = np.asarray(values, dtype=dtype)
         if array.size != n_envs:
             raise ValueError(f"{name} has {array.size} values but {n_envs} observations came: pass one per env.")
         return array.reshape(n_envs)
@@ -368,10 +380,10 @@ class HierarchicalTransformerPolicy(BasePolicy):
         slots = np.arange(k)
         index = np.where(slots > positions[:, None], k + 1, slots + full[:, None])
         index[np.arange(n), positions] = k
-        index = th.as_tensor(index, device=device)
+        index_t = th.as_tensor(index, device=device)
         rows = th.arange(n, device=device)[:, None]
-        window = th.cat([ctx.window, item[:, None], th.zeros_like(item)[:, None]], dim=1)[rows, index]
-        times = th.cat([ctx.window_timesteps, timestep, th.zeros_like(timestep)], dim=1)[rows, index]
+        window = th.cat([ctx.window, item[:, None], th.zeros_like(item)[:, None]], dim=1)[rows, index_t]
+        times = th.cat([ctx.window_timesteps, timestep, th.zeros_like(timestep)], dim=1)[rows, index_t]
         return window, times, positions
 
     def _warn_stateless_loop(self) -> None:
@@ -444,7 +456,8 @@ class HierarchicalTransformerPolicy(BasePolicy):
                 # A return-to-go continues from the env's previous prompt, less the reward received since.
                 received = np.zeros(n) if rewards is None else self._per_env(rewards, n, "rewards", np.float32)
                 previous = ctx.window[np.arange(n), np.maximum(lengths - 1, 0), :p]
-                decremented = self.high_level.decrement(previous, th.as_tensor(received, device=device))
+                prompt_source = cast(_RewardPrompt, self.high_level)
+                decremented = prompt_source.decrement(previous, th.as_tensor(received, device=device))
                 new_prompt = th.where(th.as_tensor(going, device=device)[:, None], decremented, new_prompt)
             item = th.cat([new_prompt, new_state, new_state.new_zeros(n, self.action_dim)], dim=-1)
             window, timesteps, positions = self._advance(ctx, item, lengths, steps)
@@ -453,10 +466,10 @@ class HierarchicalTransformerPolicy(BasePolicy):
             )
             # The window is this call's own tensor, so writing the action in place leaves the caller's state alone.
             window[np.arange(n), positions, p + s :] = scaled
-            scaled = scaled.cpu().numpy()
+            scaled_np = scaled.cpu().numpy()
         new_ctx = TransformerContext(self.context_owner, window, timesteps, np.minimum(lengths + 1, self.context_len),
                                      steps + 1)  # fmt: skip
-        actions = self.unscale_action(scaled).reshape((-1, *self.action_space.shape))
+        actions = self.unscale_action(scaled_np).reshape((-1, *cast(tuple[int, ...], self.action_space.shape)))
         if not vectorized:
             actions = actions.squeeze(axis=0)
         return actions, new_ctx

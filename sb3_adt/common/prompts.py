@@ -51,6 +51,7 @@ class ReturnToGoPrompt(HighLevelPolicy):
 
     prompt_dim = 1
     uses_rewards = True
+    target_return: th.Tensor
 
     def __init__(self, target_return: float, scale: float = 1.0) -> None:
         super().__init__()

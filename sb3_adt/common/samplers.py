@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -37,7 +37,7 @@ class _SamplerRng:
 
     def get_rng_state(self) -> dict:
         """The generator's ``bit_generator.state``: a dict of plain ints and strings (JSON-serializable)."""
-        return self.rng.bit_generator.state
+        return cast(dict, self.rng.bit_generator.state)  # a dict, which numpy types as a Mapping
 
     def set_rng_state(self, state: dict) -> None:
         """Continue the draws from a state returned by :meth:`get_rng_state`."""
@@ -59,10 +59,10 @@ class TransitionSampler(_SamplerRng):
 
     def __init__(
         self,
-        states: np.ndarray,
-        actions: np.ndarray,
+        states: th.Tensor | np.ndarray,
+        actions: th.Tensor | np.ndarray,
         rewards: np.ndarray,
-        next_states: np.ndarray,
+        next_states: th.Tensor | np.ndarray,
         terminals: np.ndarray,
         device: th.device | str = "cpu",
         seed: int | None = None,
@@ -105,10 +105,10 @@ class SegmentSampler(_SamplerRng):
 
     def __init__(
         self,
-        states: np.ndarray,
-        actions: np.ndarray,
-        prompts: np.ndarray,
-        weights: np.ndarray,
+        states: th.Tensor | np.ndarray,
+        actions: th.Tensor | np.ndarray,
+        prompts: th.Tensor | np.ndarray,
+        weights: th.Tensor | np.ndarray,
         timesteps: np.ndarray,
         episode_starts: np.ndarray,
         episode_lengths: np.ndarray,

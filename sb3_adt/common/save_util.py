@@ -33,11 +33,14 @@ import platform
 import secrets
 import zipfile
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import torch as th
 
 from sb3_adt.common.validation import ENV_HINT
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
 
 METADATA_FILE = "sb3_adt.json"
 METADATA_FORMAT = 1
@@ -211,7 +214,8 @@ def _check_archive(archive: zipfile.ZipFile, name: str, algorithm: type | None) 
             f"'{name}' is not an sb3_adt model: it has no '{METADATA_FILE}' and its policy comes from '{module}' "
             "(a Stable-Baselines3 zip? load it with the class that saved it)."
         )
-    if algorithm is not None and module not in {cls.__module__ for cls in algorithm.policy_aliases.values()}:
+    aliases = {} if algorithm is None else cast("type[BaseAlgorithm]", algorithm).policy_aliases
+    if algorithm is not None and module not in {cls.__module__ for cls in aliases.values()}:
         raise ValueError(
             f"'{name}' holds a model of another sb3_adt algorithm (its policy comes from '{module}'), not a "
             f"{algorithm.__name__}: load it with the class that saved it."

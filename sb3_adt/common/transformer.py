@@ -215,12 +215,26 @@ class CausalTransformer(nn.Module):
         """
         if self.training:
             raise RuntimeError("predict_last is the inference path: call .eval() first (dropout is not applied).")
-        n = self.tokens_per_step
         positions = np.asarray(positions)
         t = int(positions.max()) + 1
-        x = self.embed(prompts[:, :t], states[:, :t], actions[:, :t], timesteps[:, :t])[:, : n * t - 1]
+        at = th.as_tensor(positions, device=states.device)
+        return self.predict_at(prompts[:, :t], states[:, :t], actions[:, :t], timesteps[:, :t], at)
+
+    def predict_at(
+        self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor, positions: th.Tensor
+    ) -> th.Tensor:
+        """
+        :meth:`predict_last` with ``positions`` a tensor and the whole window kept: no shape depends on a value,
+        so that it traces into a fixed graph (the ONNX export). The tokens after a row's state token are masked
+        by causal attention, so the action is the same as with the window cut.
+
+        :param positions: (B,) long tensor of window positions in ``[0, T)``
+        :return: predicted actions in [-1, 1], (B, action_dim)
+        """
+        n = self.tokens_per_step
+        x = self.embed(prompts, states, actions, timesteps)[:, : n * states.shape[1] - 1]
         *blocks, last = self.blocks
         for block in blocks:
             x = block(x)
-        query = th.as_tensor(n * positions + n - 2, device=x.device)[:, None]
+        query = (n * positions + n - 2)[:, None]
         return th.tanh(self.action_head(self.ln_f(last(x, query)[:, 0])))

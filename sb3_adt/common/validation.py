@@ -266,13 +266,14 @@ def load_checked_data(
     :param download: download a dataset id that is not present locally
     :param context_len: the transformer's context length
     """
-    if dataset is not None and not isinstance(dataset, OfflineData):
-        dataset = load_minari(dataset, download)
-    if dataset is not None:
-        name = dataset.id if isinstance(dataset, minari.MinariDataset) else dataset.dataset_id
+    source: minari.MinariDataset | OfflineData | None = (
+        load_minari(dataset, download) if dataset is not None and not isinstance(dataset, OfflineData) else dataset
+    )
+    if source is not None:
+        name = source.id if isinstance(source, minari.MinariDataset) else source.dataset_id
         # Before flattening: an image dataset is refused without being read.
-        check_spaces(dataset.observation_space, dataset.action_space, f"Dataset '{name}'")
-    data = OfflineData.from_minari(dataset) if isinstance(dataset, minari.MinariDataset) else dataset
+        check_spaces(source.observation_space, source.action_space, f"Dataset '{name}'")
+    data = OfflineData.from_minari(source) if isinstance(source, minari.MinariDataset) else source
     if data is not None:
         check_episode_lengths(data, context_len)
     return data

@@ -99,9 +99,11 @@ def build_parser() -> argparse.ArgumentParser:
     mujoco = sub.add_parser("mujoco", help=RECIPES["mujoco"])
     mujoco.add_argument("--env", default="hopper", help=f"one of {sorted(MUJOCO_ENVS)} or a Gymnasium id")
     mujoco.add_argument("--level", choices=LEVELS, default="medium")
-    mujoco.add_argument("--policy", default=None, help="medium policy zip (default: shared <env>-medium-sac.zip)")
     mujoco.add_argument(
-        "--expert-policy", default=None, help="expert policy zip (default: shared <env>-expert-sac.zip)"
+        "--policy", default=None, help="medium policy zip (default: <env>-medium-sac.zip in the behavior folder)"
+    )
+    mujoco.add_argument(
+        "--expert-policy", default=None, help="expert policy zip (default: <env>-expert-sac.zip in the behavior folder)"
     )
     mujoco.add_argument("--replay", default=None, help="replay buffer npz for medium-replay")
     mujoco.add_argument("--episodes", type=int, default=DEFAULT_N_EPISODES, help="episodes per policy")
@@ -112,7 +114,11 @@ def build_parser() -> argparse.ArgumentParser:
     mujoco.add_argument("--ref-min-score", type=float, default=None, help="random return (default: measured)")
     mujoco.add_argument("--ref-max-score", type=float, default=None, help="expert return (default: measured)")
     mujoco.add_argument("--ref-episodes", type=int, default=10, help="episodes per measured reference score")
-    mujoco.add_argument("--behavior-dir", default=None, help="where default policies are looked up")
+    mujoco.add_argument(
+        "--behavior-dir",
+        default=None,
+        help="where default policies are looked up (default: $SB3_ADT_BEHAVIOR_DIR, else ./behavior)",
+    )
     mujoco.add_argument(
         "--train-target", type=float, default=None, help="train a SAC medium policy to this return if none (slow)"
     )

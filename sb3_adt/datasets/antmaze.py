@@ -15,6 +15,8 @@ the data are not a substitute for the expert-driven D4RL data.
 
 from __future__ import annotations
 
+from typing import Any, cast
+
 import gymnasium as gym
 import minari
 import numpy as np
@@ -82,7 +84,7 @@ def make_antmaze_env(maze: str, eval_env: bool = False, max_episode_steps: int |
         raise ValueError(f"Unknown maze {maze!r}, choose one of {sorted(MAZES)}")
     _register_maze_envs()
     env_id, default_length = MAZES[maze]
-    kwargs = dict(ENV_KWARGS)
+    kwargs: dict[str, Any] = dict(ENV_KWARGS)
     if eval_env:
         kwargs["maze_map"] = eval_maze_map(maze)
     return gym.make(env_id, max_episode_steps=max_episode_steps or default_length, **kwargs)
@@ -208,11 +210,12 @@ def make_antmaze_dataset(
         return existing
 
     env = make_antmaze_env(maze, max_episode_steps=episode_length)
-    policy = CorrelatedNoisePolicy(env.action_space, sigma=action_noise, seed=seed)
+    policy = CorrelatedNoisePolicy(cast(gym.spaces.Box, env.action_space), sigma=action_noise, seed=seed)
     episodes = _collect_episodes(env, policy, n_steps=n_steps, seed=seed, progress=progress)
 
     eval_env = make_antmaze_env(maze, eval_env=True)
     ref_min = evaluate_returns(eval_env, None, n_ref_episodes, seed=seed + 1, progress=progress, desc="random ref")
+    assert eval_env.spec is not None and eval_env.spec.max_episode_steps is not None  # make_antmaze_env sets them
     ref_max = float(eval_env.spec.max_episode_steps)
 
     description = (

@@ -20,6 +20,7 @@ import functools
 import importlib.metadata
 import shutil
 import warnings
+from typing import cast
 
 import gymnasium as gym
 import minari
@@ -135,14 +136,14 @@ def kitchen_spaces(tasks: list[str]) -> tuple[gym.spaces.Dict, gym.spaces.Box]:
     def goal_space() -> gym.spaces.Dict:
         # Built from plain dicts like the env does, so that keys are sorted the same way at both levels.
         return gym.spaces.Dict(
-            {task: gym.spaces.Box(-np.inf, np.inf, shape=indices[task].shape, dtype="float64") for task in tasks}
+            {task: gym.spaces.Box(-np.inf, np.inf, shape=indices[task].shape, dtype=np.float64) for task in tasks}
         )
 
     observation_space = gym.spaces.Dict(
         dict(
             desired_goal=goal_space(),
             achieved_goal=goal_space(),
-            observation=gym.spaces.Box(-np.inf, np.inf, shape=(OBSERVATION_DIM,), dtype="float64"),
+            observation=gym.spaces.Box(-np.inf, np.inf, shape=(OBSERVATION_DIM,), dtype=np.float64),
         )
     )
     action_space = gym.spaces.Box(low=-1.0, high=1.0, shape=(9,), dtype=np.float64)
@@ -267,7 +268,7 @@ def make_kitchen_dataset(
     check_kitchen_env()
 
     env = gym.make(KITCHEN_ENV_ID, **kitchen_env_kwargs(variant))
-    policy = CorrelatedNoisePolicy(env.action_space, sigma=action_noise, seed=seed)
+    policy = CorrelatedNoisePolicy(cast(gym.spaces.Box, env.action_space), sigma=action_noise, seed=seed)
     episodes = []
     for index in tqdm(range(n_episodes), desc="kitchen", disable=not progress, unit="episode"):
         obs, _ = env.reset(seed=seed + index)

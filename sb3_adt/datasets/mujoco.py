@@ -20,8 +20,9 @@ here on Hopper-v5, so a medium Hopper policy (~120k steps) takes about half an h
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import minari
@@ -36,9 +37,18 @@ MUJOCO_ENVS: dict[str, str] = {
     "halfcheetah": "HalfCheetah-v5",
 }
 LEVELS = ("medium", "expert", "medium-replay", "medium-expert")
-#: Where default behavior policies are looked up, relative to the working directory: the team's shared folder
-#: beside a checkout (``../shared/behavior``, see its README). Pass ``behavior_dir`` or explicit paths elsewhere.
-DEFAULT_BEHAVIOR_DIR = Path("../shared/behavior")
+#: Where default behavior policies are looked up when no ``behavior_dir`` is passed: the folder named by the
+#: environment variable ``SB3_ADT_BEHAVIOR_DIR``, else ``behavior`` in the working directory (read when a recipe
+#: runs, so that setting the variable later counts).
+DEFAULT_BEHAVIOR_DIR = Path("behavior")
+BEHAVIOR_DIR_VARIABLE = "SB3_ADT_BEHAVIOR_DIR"
+
+
+def default_behavior_dir() -> Path:
+    """``$SB3_ADT_BEHAVIOR_DIR`` if set, else :data:`DEFAULT_BEHAVIOR_DIR`."""
+    return Path(os.environ.get(BEHAVIOR_DIR_VARIABLE) or DEFAULT_BEHAVIOR_DIR)
+
+
 DEFAULT_N_EPISODES = 200
 
 
@@ -61,14 +71,14 @@ def resolve_env(env: str) -> tuple[str, str]:
 
 def default_behavior_file(env_name: str, kind: str, behavior_dir: str | Path | None = None) -> Path | None:
     """
-    Path of a shared behavior file (``<env>-<kind>-sac.zip`` or ``<env>-medium-replay.npz``) if it exists.
+    Path of a default behavior file (``<env>-<kind>-sac.zip`` or ``<env>-medium-replay.npz``) if it exists.
 
     :param env_name: short env name (``hopper``)
     :param kind: ``"medium"``, ``"expert"`` or ``"medium-replay"``
-    :param behavior_dir: directory to look in, default :data:`DEFAULT_BEHAVIOR_DIR`
+    :param behavior_dir: directory to look in, default :func:`default_behavior_dir`
     :return: the path, or None when there is no such file
     """
-    directory = Path(behavior_dir) if behavior_dir is not None else DEFAULT_BEHAVIOR_DIR
+    directory = Path(behavior_dir) if behavior_dir is not None else default_behavior_dir()
     file_name = f"{env_name}-medium-replay.npz" if kind == "medium-replay" else f"{env_name}-{kind}-sac.zip"
     path = directory / file_name
     return path if path.is_file() else None
@@ -221,11 +231,11 @@ def replay_buffer_episodes(path: str | Path, observation_dtype: Any = np.float64
     dones, timeouts = flat("dones").astype(bool), flat("timeouts").astype(bool)
     terminations = dones & ~timeouts
     truncations = timeouts.copy()
-    ends = list(np.flatnonzero(dones))
+    ends: list[int | np.integer] = list(np.flatnonzero(dones))
     if len(dones) and not dones[-1]:
         truncations[-1] = True
         ends.append(len(dones) - 1)
-    episodes = []
+    episodes: list = []
     start = 0
     for end in ends:
         obs = np.concatenate([observations[start : end + 1], next_observations[end : end + 1]])
@@ -258,8 +268,9 @@ def train_behavior_policy(
     """
     Train an SB3 SAC behavior policy (SB3 defaults) until its deterministic evaluation return reaches a target.
 
-    This is the recipe of the shared medium policies. It is slow on a CPU (~75 SAC steps/s on Hopper-v5
-    here: a 1500-return Hopper takes ~120k steps, half an hour); pass your own policies when you have them.
+    This is how the medium policies of the default behavior folder were made. It is slow on a CPU (~75 SAC
+    steps/s on Hopper-v5 here: a 1500-return Hopper takes ~120k steps, half an hour); pass your own policies when
+    you have them.
 
     :param env: short name or Gymnasium id
     :param target_return: stop at the first evaluation whose mean return reaches it
@@ -298,6 +309,7 @@ def train_behavior_policy(
     if replay_path is not None:
         Path(replay_path).parent.mkdir(parents=True, exist_ok=True)
         buffer = model.replay_buffer
+        assert buffer is not None  # SAC builds it in its constructor
         size = buffer.buffer_size if buffer.full else buffer.pos
         # A full circular buffer starts at pos; unroll it into collection order.
         order = (np.arange(size) + (buffer.pos if buffer.full else 0)) % buffer.buffer_size
@@ -348,10 +360,11 @@ def make_mujoco_dataset(
     :param seed: seed of the env resets, SB3's action sampling and the action noise
     :param dataset_id: Minari id; default ``sb3_adt/<env>-<level>-v0``
     :param overwrite: replace an existing dataset with this id
-    :param policy: the medium policy zip (default: the shared ``<env>-medium-sac.zip`` if present)
-    :param expert_policy: the expert policy zip (default: the shared ``<env>-expert-sac.zip`` if present); it
-        makes the ``expert`` episodes and measures the max reference score
-    :param replay: replay buffer ``.npz`` for ``medium-replay`` (default: the shared one if present)
+    :param policy: the medium policy zip (default: ``<env>-medium-sac.zip`` in the behavior folder, if present)
+    :param expert_policy: the expert policy zip (default: ``<env>-expert-sac.zip`` in the behavior folder, if
+        present); it makes the ``expert`` episodes and measures the max reference score
+    :param replay: replay buffer ``.npz`` for ``medium-replay`` (default: ``<env>-medium-replay.npz`` in the
+        behavior folder, if present)
     :param algo: SB3 algorithm of the zips
     :param deterministic: roll out deterministic actions instead of sampling them
     :param action_noise: std of extra Gaussian action noise, relative to half the action range
@@ -360,7 +373,7 @@ def make_mujoco_dataset(
     :param ref_min_score: random-policy return; measured when None
     :param ref_max_score: expert return; measured with ``expert_policy`` when None
     :param n_ref_episodes: episodes averaged by each measured reference score
-    :param behavior_dir: where default policies are looked up, default :data:`DEFAULT_BEHAVIOR_DIR`; also
+    :param behavior_dir: where default policies are looked up, default :func:`default_behavior_dir`; also
         where a policy trained by ``train_target_return`` is saved and found again (default
         ``./sb3_adt_behavior``), as ``<env>-sac-target<return>-seed<seed>.zip`` and ``...-replay.npz``
     :param train_target_return: when no medium policy is given or found, train one with SAC to this return
@@ -393,7 +406,7 @@ def make_mujoco_dataset(
         if train_target_return is None:
             what = "replay buffer (--replay)" if level == "medium-replay" else "medium policy (--policy)"
             raise FileNotFoundError(
-                f"No {what} for {env_id} was given or found in {behavior_dir or DEFAULT_BEHAVIOR_DIR}; pass one, "
+                f"No {what} for {env_id} was given or found in {behavior_dir or default_behavior_dir()}; pass one, "
                 "or pass train_target_return (CLI: --train-target) to train one with SAC (slow)."
             )
         trained_dir = Path(behavior_dir) if behavior_dir is not None else Path("sb3_adt_behavior")
@@ -415,19 +428,25 @@ def make_mujoco_dataset(
 
     episodes: list = []
     sources = []
+    # MuJoCo's actions are a Box.
+    action_space = cast(gym.spaces.Box, data_env.action_space)
+    eval_action_space = cast(gym.spaces.Box, eval_env.action_space)
     if level in ("medium", "medium-expert"):
+        assert policy is not None  # given, found or trained above
         model = load_sb3_policy(policy, data_env, algo)
-        behavior = SB3PolicyFn(model, data_env.action_space, deterministic, action_noise, np.random.default_rng(seed))
+        behavior = SB3PolicyFn(model, action_space, deterministic, action_noise, np.random.default_rng(seed))
         episodes += rollout_episodes(data_env, behavior, n_episodes, seed, 0, progress, desc="medium")
         sources.append(f"{n_episodes} episodes of {Path(policy).name}")
     if level in ("expert", "medium-expert"):
+        assert expert_policy is not None  # checked above
         model = load_sb3_policy(expert_policy, data_env, algo)
         # A seed of its own, so that the expert half of medium-expert is the expert dataset's episodes.
         expert_rng = np.random.default_rng(seed + 1)
-        behavior = SB3PolicyFn(model, data_env.action_space, deterministic, action_noise, expert_rng)
+        behavior = SB3PolicyFn(model, action_space, deterministic, action_noise, expert_rng)
         episodes += rollout_episodes(data_env, behavior, n_episodes, seed + 1, len(episodes), progress, desc="expert")
         sources.append(f"{n_episodes} episodes of {Path(expert_policy).name}")
     if level == "medium-replay":
+        assert replay is not None  # given, found or trained above
         episodes = replay_buffer_episodes(replay, data_env.observation_space.dtype)
         sources.append(f"the replay buffer {Path(replay).name} ({sum(len(e.rewards) for e in episodes)} transitions)")
 
@@ -436,13 +455,15 @@ def make_mujoco_dataset(
             evaluate_returns(eval_env, None, n_ref_episodes, seed + 2, progress=progress, desc="random ref").mean()
         )
     if ref_max_score is None:
-        expert = SB3PolicyFn(load_sb3_policy(expert_policy, eval_env, algo), eval_env.action_space, True)
+        assert expert_policy is not None  # checked above
+        expert = SB3PolicyFn(load_sb3_policy(expert_policy, eval_env, algo), eval_action_space, True)
         ref_max_score = float(
             evaluate_returns(eval_env, expert, n_ref_episodes, seed + 3, progress=progress, desc="expert ref").mean()
         )
 
     sampling = "deterministic actions" if deterministic else "sampled actions"
     how = "" if level == "medium-replay" else f" ({sampling}, extra Gaussian action noise std {action_noise})"
+    assert eval_env.spec is not None  # gym.make sets it
     description = (
         f"{env_id} {level}: {' + '.join(sources)}{how}. "
         f"Reference scores on {eval_env.spec.id} (time limit {eval_env.spec.max_episode_steps}): random actions "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import gymnasium as gym
 import minari
 import numpy as np
@@ -47,7 +49,8 @@ def make_pendulum_dataset(
         return existing
     env = gym.make("Pendulum-v1")
     rng = np.random.default_rng(seed)
-    low, high = env.action_space.low, env.action_space.high
+    action_space = cast(gym.spaces.Box, env.action_space)
+    low, high = action_space.low, action_space.high
     episodes = []
     for episode in range(n_episodes):
         noise = rng.uniform(0.0, max_noise)

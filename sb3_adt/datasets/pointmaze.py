@@ -11,7 +11,7 @@ continuing, so it never terminates).
 from __future__ import annotations
 
 from collections import deque
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import minari
@@ -157,7 +157,7 @@ def _collect_stream(
     from tqdm.auto import tqdm
 
     rng = np.random.default_rng(seed)
-    unwrapped = env.unwrapped
+    unwrapped: Any = env.unwrapped  # a gymnasium-robotics maze env (the package has no type hints)
     obs, _ = env.reset(seed=seed)
     keys = ("observation", "achieved_goal", "desired_goal")
     episodes: list = []
@@ -264,8 +264,8 @@ def make_pointmaze_dataset(
     )
     # The recorded spec carries the episode length as its time limit, but the data is one continuing stream
     # that is never reset (as in D4RL), so it is stepped below the TimeLimit wrapper and cut by our own count.
-    stream_env = env.env
-    controller = WaypointController(env.unwrapped.maze)
+    stream_env = cast(gym.Wrapper, env).env
+    controller = WaypointController(cast(Any, env.unwrapped).maze)  # gymnasium-robotics has no type hints
     episodes = _collect_stream(
         stream_env,
         controller,
@@ -279,7 +279,7 @@ def make_pointmaze_dataset(
 
     eval_env = gym.make(eval_id, continuing_task=True, reset_target=False, reward_type=reward_type)
     ref_min = evaluate_returns(eval_env, None, n_ref_episodes, seed=seed + 1, progress=progress, desc="random ref")
-    expert = WaypointController(eval_env.unwrapped.maze)
+    expert = WaypointController(cast(Any, eval_env.unwrapped).maze)
     ref_max = evaluate_returns(eval_env, expert, n_ref_episodes, seed=seed + 2, progress=progress, desc="expert ref")
 
     description = (

@@ -21,7 +21,7 @@ the expectile takes from the d->b->e actions, so the in-sample optimum from ``a`
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import minari
@@ -168,7 +168,7 @@ def make_stitch_dataset(
         return existing
     register_stitch_env()
     env = gym.make(STITCH_ENV_ID, start="both")
-    step_size = env.unwrapped.step_size
+    step_size = cast(StitchEnv, env.unwrapped).step_size
     rng = np.random.default_rng(seed)
     episodes = []
     for episode in range(n_episodes):
@@ -179,13 +179,14 @@ def make_stitch_dataset(
             waypoint, end = POINT_B, POINT_C
         else:
             waypoint, end = None, POINT_F
-        passed_b = waypoint is None
+        passed_b: bool | np.bool_ = waypoint is None
         observations, actions, rewards = [obs], [], []
         done, truncated = False, False
         while not done:
             position = obs.astype(np.float64)
             passed_b = passed_b or np.linalg.norm(position - POINT_B) <= 0.15 or position[0] >= POINT_B[0]
-            action = _towards(position, end if passed_b else waypoint, step_size)
+            # The waypoint is None only when passed_b starts True.
+            action = _towards(position, end if passed_b else cast(np.ndarray, waypoint), step_size)
             action = np.clip(action + action_noise * rng.standard_normal(2), -1.0, 1.0).astype(np.float32)
             obs, reward, terminated, truncated, _ = env.step(action)
             observations.append(obs)

@@ -13,6 +13,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
 from sb3_adt.common.datasets import OfflineData
 from sb3_adt.common.offline_algorithm import OfflineAlgorithm
+from sb3_adt.common.policies import TransformerContext
 from sb3_adt.common.validation import check_finite, check_positive
 from sb3_adt.dt.policies import DTPolicy
 
@@ -107,14 +108,14 @@ class DT(OfflineAlgorithm):
         prompts = self.policy.high_level.relabel(states, actions, returns_to_go=rtg)
         return prompts, th.ones(len(states), device=states.device)
 
-    def predict(  # type: ignore[override]
+    def predict(  # type: ignore[override]  # the state is a TransformerContext, not SB3's tuple of arrays
         self,
         observation: np.ndarray | dict[str, np.ndarray],
-        state: tuple[np.ndarray, ...] | None = None,
+        state: TransformerContext | None = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
         rewards: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+    ) -> tuple[np.ndarray, TransformerContext]:
         """
         Act as :meth:`HierarchicalTransformerPolicy.predict`, with the return-to-go decremented by ``rewards``.
 

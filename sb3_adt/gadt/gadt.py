@@ -223,7 +223,7 @@ class GADT(OfflineAlgorithm):
             seed=self.seed, high_level_goals=self.high_level_goals,
         )  # fmt: skip
 
-    def _critic_update(self, sampler: GoalSampler) -> dict[str, float]:  # type: ignore[override]
+    def _critic_update(self, sampler: GoalSampler) -> dict[str, th.Tensor]:  # type: ignore[override]
         return self.policy.critic.train_step(sampler.sample(self.critic_batch_size), bf16=self.bf16_enabled)
 
     def _relabel(self, rows: np.ndarray, states: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:

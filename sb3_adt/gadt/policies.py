@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch as th
@@ -59,6 +59,9 @@ class GADTPolicy(HierarchicalTransformerPolicy):
 
     critic: HIQLCritic
     default_state_keys = ROBOT_KEYS
+    # Buffers registered in __init__ (nn.Module's __getattr__ types them as ``Tensor | Module``).
+    goal_mean: th.Tensor
+    goal_std: th.Tensor
 
     def __init__(
         self,
@@ -79,8 +82,8 @@ class GADTPolicy(HierarchicalTransformerPolicy):
         #: The parts of the robot state s of the critic and of ``prompt_space="observation"`` subgoals.
         self.robot_keys = tuple(key for key in state_keys if key != "desired_goal")
         self.observation_dim = state_space_dim(observation_space, self.robot_keys)
-        self.goal_dim = spaces.flatdim(observation_space["desired_goal"])
-        super().__init__(observation_space, *args, state_keys=state_keys, **kwargs)
+        self.goal_dim = spaces.flatdim(cast(spaces.Dict, observation_space)["desired_goal"])  # checked above
+        super().__init__(observation_space, *args, **dict(kwargs, state_keys=state_keys))
         self.register_buffer("goal_mean", th.zeros(self.goal_dim))
         self.register_buffer("goal_std", th.ones(self.goal_dim))
         self._arch.update(prompt_space=prompt_space, prompt=prompt)
@@ -129,8 +132,9 @@ class GADTPolicy(HierarchicalTransformerPolicy):
     def observation_prompt(self, obs: PyTorchObs, states: th.Tensor) -> th.Tensor:
         if self.prompt == "none":
             return self.high_level(states)
-        goals = self.normalize_goal(obs["desired_goal"].flatten(1).float())
-        achieved = self.normalize_goal(obs["achieved_goal"].flatten(1).float())
+        obs_dict = cast(dict[str, th.Tensor], obs)  # a goal dict (check_goal_space)
+        goals = self.normalize_goal(obs_dict["desired_goal"].flatten(1).float())
+        achieved = self.normalize_goal(obs_dict["achieved_goal"].flatten(1).float())
         return self.high_level(states, goals=goals, achieved_goals=achieved)
 
 

@@ -38,9 +38,16 @@ class MlpActor(nn.Module):
         self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor, positions: np.ndarray
     ) -> th.Tensor:
         """The action of row ``i`` at window position ``positions[i]`` (the transformer's inference signature)."""
-        rows = th.arange(len(states), device=states.device)
-        at = th.as_tensor(positions, device=states.device)
-        return th.tanh(self.net(th.cat([prompts[rows, at], states[rows, at]], dim=-1)))
+        return self.predict_at(prompts, states, actions, timesteps, th.as_tensor(positions, device=states.device))
+
+    def predict_at(
+        self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor, positions: th.Tensor
+    ) -> th.Tensor:
+        """:meth:`predict_last` with ``positions`` a tensor (the transformer's traceable signature)."""
+        at = positions[:, None, None]
+        step = th.cat([prompts.gather(1, at.expand(-1, 1, prompts.shape[-1])),
+                       states.gather(1, at.expand(-1, 1, states.shape[-1]))], dim=-1)[:, 0]  # fmt: skip
+        return th.tanh(self.net(step))
 
 
 def install_mlp_actor(

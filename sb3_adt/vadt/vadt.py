@@ -136,7 +136,7 @@ class VADT(OfflineAlgorithm):
             params = {**params, "policy.critic.q_optimizer": upgraded}
         super().set_parameters(params, exact_match=exact_match, device=device)
 
-    def _critic_update(self, sampler: TransitionSampler) -> dict[str, float]:
+    def _critic_update(self, sampler: TransitionSampler) -> dict[str, th.Tensor]:
         return self.policy.critic.train_step(sampler.sample(self.critic_batch_size), bf16=self.bf16_enabled)
 
     def _relabel(self, rows: np.ndarray, states: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:

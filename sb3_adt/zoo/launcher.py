@@ -65,7 +65,8 @@ def register_algorithms() -> dict[str, type]:
     # ExperimentManager builds its EvalCallback by this module-level name; the replacement takes the same
     # arguments and evaluates through sb3_adt.common.evaluation.evaluate_policy (same results for every algorithm
     # except DT, which also gets the rewards).
-    rl_zoo3.exp_manager.EvalCallback = RewardFeedingEvalCallback
+    # A monkeypatch of the class that rl_zoo3 imported, which mypy refuses as an assignment to a type.
+    rl_zoo3.exp_manager.EvalCallback = RewardFeedingEvalCallback  # type: ignore[misc]
     if importlib.util.find_spec("gymnasium_robotics") is not None:
         import gymnasium as gym
         import gymnasium_robotics

@@ -63,7 +63,7 @@ class InferenceGraph(nn.Module):
     Inputs: ``window`` (n, K, width), ``window_timesteps`` (n, K) long, ``lengths`` and ``steps`` (n,) long (after
     the episode starts are applied), ``rewards`` (n,) (read only by DT's return-to-go), then the observation: one
     tensor, or one per key of a goal dict in the order of :attr:`observation_keys`. Outputs: the action in the
-    env's units (n, *action_shape), the new window and its timesteps.
+    env's units ``(n, *action_shape)``, the new window and its timesteps.
 
     :param policy: the policy (its weights are shared, not copied)
     """

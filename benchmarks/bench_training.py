@@ -345,21 +345,34 @@ def d3rlpy_or_none(skip: bool) -> Any:
     return d3rlpy
 
 
-def predict_times(model: Any, n_envs: int, calls: int, rng: np.random.Generator) -> np.ndarray:
+def onnx_policy(model: Any) -> Any:
+    """The model exported to ONNX and loaded in onnxruntime, or None when onnx or onnxruntime is missing."""
+    try:
+        from sb3_adt.onnx import OnnxPolicy
+
+        path = Path(tempfile.mkdtemp()) / "predict.onnx"
+        return OnnxPolicy(model.export_onnx(path), threads=th.get_num_threads())
+    except ImportError:
+        return None
+
+
+def predict_times(model: Any, n_envs: int, calls: int, rng: np.random.Generator, predictor: Any = None) -> np.ndarray:
     """
     Wall times of ``calls`` calls of ``model.predict(obs, state, episode_start)`` on ``n_envs`` envs, each on a full
-    context window (more than K calls are made first).
+    context window (more than K calls are made first); ``predictor`` (an ``OnnxPolicy`` of the model) is called
+    instead when given.
     """
     observations = rng.standard_normal((calls + 1, n_envs, model.policy.state_dim)).astype(np.float32)
+    predict = model.predict if predictor is None else predictor.predict
     episode_start = np.zeros(n_envs, dtype=bool)
     state = None
     for _ in range(model.context_len + 5):
-        _, state = model.predict(observations[0], state, episode_start, deterministic=True)
+        _, state = predict(observations[0], state, episode_start, deterministic=True)
     times = np.empty(calls)
     for i in range(calls):
         start = time.perf_counter()
         # predict returns numpy actions, so the device work is done when it returns.
-        _, state = model.predict(observations[i + 1], state, episode_start, deterministic=True)
+        _, state = predict(observations[i + 1], state, episode_start, deterministic=True)
         times[i] = time.perf_counter() - start
     return times
 
@@ -614,11 +627,21 @@ def run(args: argparse.Namespace) -> tuple[list[Figure], dict[str, Any]]:
     hiql, hiql_hidden = bench_hiql(bench, OfflineData.from_minari("bench/goals-v0"))
     figures += hiql
 
-    bench.log("predict")
+    bench.log("predict (torch, and onnxruntime when installed; bench_predict.py adds d3rlpy's)")
+    onnx = onnx_policy(vadt)
     for n_envs, limit in ((1, 1.0), (16, 3.0)):
+        envs = f"{n_envs} env{'s' if n_envs > 1 else ''}"
         times = predict_times(vadt, n_envs, args.predict_calls, np.random.default_rng(args.seed + n_envs))
-        figures.append(measured(f"predict, {n_envs} env{'s' if n_envs > 1 else ''}, full context", times))
+        figures.append(measured(f"predict, {envs}, full context", times))
         below(figures[-1], limit)
+        torch_row = figures[-1]
+        row = Figure(f"onnxruntime OnnxPolicy.predict, {envs}, full context", None, "ms", note="onnx not installed")
+        if onnx is not None:
+            times = predict_times(vadt, n_envs, args.predict_calls, np.random.default_rng(args.seed + n_envs), onnx)
+            row = measured(row.name, times)
+            below(row, limit)
+            row.note = f"{torch_row.value / row.value:.2f}x torch predict"
+        figures.append(row)
     figures.append(flatten)
 
     names = (

@@ -35,6 +35,8 @@ ROWS = {
     "sb3_adt HIQL critic update, bf16=True",
     "predict, 1 env, full context",
     "predict, 16 envs, full context",
+    "onnxruntime OnnxPolicy.predict, 1 env, full context",
+    "onnxruntime OnnxPolicy.predict, 16 envs, full context",
     "flatten 3,000-step Minari dataset (OfflineData.from_minari)",
 }
 

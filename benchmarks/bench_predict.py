@@ -2,7 +2,8 @@
 Speed of ``predict`` with a full context at the paper's actor shape (d 128, 3 layers, 1 head, context 20) on a
 Hopper-like task (11-dim state, 3-dim action): median milliseconds per call for 1 and 16 envs, of
 
-- sb3_adt's torch ``predict`` (the reference of the ratios),
+- sb3_adt's torch ``predict`` (the reference of the ratios), whose full-window steps run as a traced graph, and the
+  same with ``traced_predict=False`` (every step eager, as before the traced graph),
 - the same policy exported with ``export_onnx`` and run by onnxruntime (:class:`sb3_adt.onnx.OnnxPolicy`),
 - d3rlpy's DecisionTransformer at the same shape through ``StatefulTransformerWrapper.predict``, its inference
   path, which serves one env: 16 envs are 16 wrappers called in turn (when d3rlpy is installed),
@@ -107,6 +108,15 @@ def main() -> None:
     for n_envs in (1, 16):
         obs = rng.normal(size=(n_envs, STATE_DIM)).astype(np.float32)
         fns: dict[str, Callable[[], None]] = {"torch predict": _stateful(policy.predict, obs, k + 5)}
+
+        def eager_predict(*args: Any, **kwargs: Any) -> Any:
+            policy.traced_predict = False
+            try:
+                return policy.predict(*args, **kwargs)
+            finally:
+                policy.traced_predict = True
+
+        fns["torch predict, eager (traced_predict=False)"] = _stateful(eager_predict, obs, k + 5)
         if onnx is not None:
             # The same actions before any timing (the window is full in both).
             a, s = policy.predict(obs, None, episode_start=np.ones(n_envs, bool))

@@ -13,6 +13,8 @@ from __future__ import annotations
 import json
 import os
 import warnings
+import weakref
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -112,6 +114,50 @@ class InferenceGraph(nn.Module):
         new_window = th.cat([new_window[..., : p + s], th.where(at, scaled[:, None], new_window[..., p + s :])], -1)
         action = self.action_low + 0.5 * (scaled + 1.0) * (self.action_high - self.action_low)
         return action.reshape(n, *policy.action_space.shape), new_window, times
+
+
+#: Per policy, the traced inference steps by (number of envs, device, the high level's settings).
+_TRACED: weakref.WeakKeyDictionary[Any, dict[tuple, Any]] = weakref.WeakKeyDictionary()
+
+
+def _trace_key(policy: Any, n_envs: int, device: th.device) -> tuple:
+    # A trace holds the Python numbers it saw (a prompt scale, DT's return scale) as constants: a new value is a
+    # new trace. Tensors (weights, normalization, DT's target return) are the policy's own, read at every call.
+    settings = tuple(
+        sorted((k, v) for k, v in vars(policy.high_level).items() if isinstance(v, (bool, int, float, str)))
+    )
+    return n_envs, str(device), settings
+
+
+def traced_step(
+    policy: Any, inputs: tuple[th.Tensor, ...], expected: tuple[th.Tensor, ...] | None = None
+) -> Callable[..., tuple[th.Tensor, th.Tensor, th.Tensor]] | None:
+    """
+    The policy's :class:`InferenceGraph` under ``torch.jit.trace`` for these inputs' number of envs, traced once
+    and cached; None when it is not available for them.
+
+    A new trace is kept only if it gives bit for bit the ``expected`` outputs (the eager path's on the same
+    inputs), so that ``predict`` acts the same with or without it.
+
+    :param policy: the policy, in eval mode
+    :param inputs: the graph's inputs (see :class:`InferenceGraph`)
+    :param expected: the eager outputs (action, window, timesteps) on ``inputs``; needed to trace
+    """
+    cache = _TRACED.setdefault(policy, {})
+    key = _trace_key(policy, inputs[0].shape[0], inputs[0].device)
+    if key in cache or expected is None:
+        return cache.get(key)
+    with th.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", th.jit.TracerWarning)
+        try:
+            step = th.jit.trace(InferenceGraph(policy), inputs, check_trace=False)
+            outputs = step(*inputs)
+        except RuntimeError:
+            cache[key] = None
+            return None
+    same = all(a.dtype == b.dtype and th.equal(a, b) for a, b in zip(outputs, expected, strict=True))
+    cache[key] = step if same else None
+    return cache[key]
 
 
 def example_inputs(policy: Any, n_envs: int = 2) -> tuple[th.Tensor, ...]:

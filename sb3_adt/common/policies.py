@@ -12,6 +12,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
+from sb3_adt.common import export
 from sb3_adt.common.datasets import STATE_KEYS, check_state_keys, is_goal_space, state_space_dim
 from sb3_adt.common.optim import make_optimizer
 from sb3_adt.common.prompts import HighLevelPolicy
@@ -138,6 +139,9 @@ class HierarchicalTransformerPolicy(BasePolicy):
     :param embedding_norm: LayerNorm on the token embeddings (see
         :class:`~sb3_adt.common.transformer.CausalTransformer`)
     """
+
+    #: Run ``predict``'s full-window steps as a traced graph (same actions, faster); False: always eager.
+    traced_predict: bool = True
 
     def __init__(
         self,
@@ -447,6 +451,23 @@ class HierarchicalTransformerPolicy(BasePolicy):
             steps[reset] = 0
         if self.training or self.transformer.training:  # set_training_mode walks every module: ~0.2 ms
             self.set_training_mode(False)
+        # Past the first K steps every window is full, and the same step runs as one traced graph, with the same
+        # actions bit for bit (checked when it is traced) and a third less time (BENCHMARKS.md).
+        full = self.traced_predict and bool((lengths == self.context_len).all())
+        graph_inputs: tuple[th.Tensor, ...] = ()
+        if full:
+            received = np.zeros(n, np.float32) if rewards is None else self._per_env(rewards, n, "rewards", np.float32)
+            keys = list(getattr(self.observation_space, "spaces", {}))
+            parts = [obs[k] for k in keys] if isinstance(obs, dict) else [obs]
+            to = lambda x: th.as_tensor(x, device=device)  # noqa: E731
+            graph_inputs = (ctx.window, ctx.window_timesteps, to(lengths), to(steps), to(received), *parts)
+            step = export.traced_step(self, graph_inputs)
+            if step is not None:
+                with th.inference_mode():
+                    action, window, timesteps = step(*graph_inputs)
+                    actions = action.cpu().numpy()
+                new_ctx = TransformerContext(self.context_owner, window, timesteps, lengths.copy(), steps + 1)
+                return (actions if vectorized else actions.squeeze(axis=0)), new_ctx
         p, s = self.high_level.prompt_dim, self.state_dim
         with th.inference_mode():
             new_state = self.obs_to_state(obs)
@@ -470,6 +491,9 @@ class HierarchicalTransformerPolicy(BasePolicy):
         new_ctx = TransformerContext(self.context_owner, window, timesteps, np.minimum(lengths + 1, self.context_len),
                                      steps + 1)  # fmt: skip
         actions = self.unscale_action(scaled_np).reshape((-1, *cast(tuple[int, ...], self.action_space.shape)))
+        if full:
+            # Trace the step once for this number of envs, kept only if it reproduces this eager step exactly.
+            export.traced_step(self, graph_inputs, (th.as_tensor(actions, device=device), window, timesteps))
         if not vectorized:
             actions = actions.squeeze(axis=0)
         return actions, new_ctx

@@ -163,9 +163,9 @@ def run_benchmark(
         jobs = []
     total = len(jobs)
     if progress:
-        done = len(grid) - total
+        done = sum(key in on_disk and on_disk[key].error is None for key in grid)
         print(f"[benchmark] suite '{suite_name}': {len(grid)} runs in the grid, {done} with a result under "
-              f"{out.resolve()}, {total} to run", flush=True)  # fmt: skip
+              f"{out.resolve()}, {total} to run now", flush=True)  # fmt: skip
         if skipped_peers:
             print(f"[benchmark] d3rlpy is not installed: {skipped_peers} left out (make bench-deps)", flush=True)
 

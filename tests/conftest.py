@@ -26,3 +26,17 @@ def pendulum_dataset(minari_root):
     from sb3_adt.datasets.pendulum import make_pendulum_dataset
 
     return make_pendulum_dataset("test/pendulum-mixed-v0", n_episodes=30, seed=0)
+
+
+@pytest.fixture(scope="module")
+def inference_datasets(tmp_path_factory):
+    """A small Pendulum and a small PointMaze umaze dataset, in a Minari storage of their own (for one module)."""
+    from sb3_adt.datasets import make_pointmaze_dataset
+    from sb3_adt.datasets.pendulum import make_pendulum_dataset
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("MINARI_DATASETS_PATH", str(tmp_path_factory.mktemp("inference_minari")))
+        yield {
+            "pendulum": make_pendulum_dataset("sb3_adt/pendulum-inference-v0", n_episodes=4, seed=0),
+            "maze": make_pointmaze_dataset("umaze", n_steps=3000, episode_length=150),
+        }

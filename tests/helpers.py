@@ -41,3 +41,26 @@ def make_dataset(dataset_id: str, env_id: str, buffers: list[EpisodeBuffer]) -> 
         dataset_id=dataset_id, buffer=buffers, env=env_id, author="tests", author_email="tests@example.org",
         code_permalink="https://example.org/tests", algorithm_name="random", data_format="hdf5",
     )  # fmt: skip
+
+
+#: Tiny budgets and transformer of the inference tests (ONNX export, the traced predict).
+TINY = dict(batch_size=8, warmup_steps=2, seed=0)
+TRANSFORMER = dict(d_model=16, n_layers=2)
+INFERENCE_ALGORITHMS = ("vadt", "gadt", "dt", "iql", "hiql")
+
+
+def tiny_model(name: str, datasets: dict):
+    """A barely trained model of each algorithm: on Pendulum (V-ADT, DT, IQL) or PointMaze umaze (G-ADT, HIQL)."""
+    from sb3_adt import DT, GADT, HIQL, IQL, VADT
+
+    if name == "vadt":
+        return VADT(dataset=datasets["pendulum"], context_len=5, critic_steps=20, reward_scale=0.1,
+                    value_prompt_scale=0.1, policy_kwargs=TRANSFORMER, **TINY)  # fmt: skip
+    if name == "dt":
+        return DT(dataset=datasets["pendulum"], context_len=5, return_scale=0.01, policy_kwargs=TRANSFORMER, **TINY)
+    if name == "iql":
+        return IQL(dataset=datasets["pendulum"], critic_steps=20, reward_scale=0.1, batch_size=8, seed=0)
+    if name == "gadt":
+        return GADT(dataset=datasets["maze"], context_len=4, critic_steps=20, critic_batch_size=64, way_steps=10,
+                    policy_kwargs=TRANSFORMER, **TINY)  # fmt: skip
+    return HIQL(dataset=datasets["maze"], critic_steps=20, critic_batch_size=64, way_steps=10, batch_size=8, seed=0)

@@ -10,42 +10,13 @@ from stable_baselines3.common.evaluation import evaluate_policy as sb3_evaluate_
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from sb3_adt import DT, GADT, HIQL, IQL, VADT
 from sb3_adt.common.evaluation import evaluate_policy, predict_takes_rewards
+
+from helpers import tiny_model
 
 pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
 from sb3_adt.onnx import OnnxPolicy  # noqa: E402
-
-TINY = dict(batch_size=8, warmup_steps=2, seed=0)
-TRANSFORMER = dict(d_model=16, n_layers=2)
-
-
-@pytest.fixture(scope="module")
-def datasets(tmp_path_factory):
-    from sb3_adt.datasets import make_pointmaze_dataset
-    from sb3_adt.datasets.pendulum import make_pendulum_dataset
-
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("MINARI_DATASETS_PATH", str(tmp_path_factory.mktemp("minari")))
-        yield {
-            "pendulum": make_pendulum_dataset("sb3_adt/pendulum-onnx-v0", n_episodes=4, seed=0),
-            "maze": make_pointmaze_dataset("umaze", n_steps=3000, episode_length=150),
-        }
-
-
-def _model(name, datasets):
-    if name == "vadt":
-        return VADT(dataset=datasets["pendulum"], context_len=5, critic_steps=20, reward_scale=0.1,
-                    value_prompt_scale=0.1, policy_kwargs=TRANSFORMER, **TINY)  # fmt: skip
-    if name == "dt":
-        return DT(dataset=datasets["pendulum"], context_len=5, return_scale=0.01, policy_kwargs=TRANSFORMER, **TINY)
-    if name == "iql":
-        return IQL(dataset=datasets["pendulum"], critic_steps=20, reward_scale=0.1, batch_size=8, seed=0)
-    if name == "gadt":
-        return GADT(dataset=datasets["maze"], context_len=4, critic_steps=20, critic_batch_size=64, way_steps=10,
-                    policy_kwargs=TRANSFORMER, **TINY)  # fmt: skip
-    return HIQL(dataset=datasets["maze"], critic_steps=20, critic_batch_size=64, way_steps=10, batch_size=8, seed=0)
 
 
 def _envs(name, n_envs):
@@ -66,8 +37,8 @@ def _envs(name, n_envs):
 
 @pytest.mark.parametrize("name", ["vadt", "gadt", "dt", "iql", "hiql"])
 @pytest.mark.parametrize("n_envs", [1, 8])
-def test_the_exported_policy_acts_as_predict_over_whole_episodes(name, n_envs, datasets, tmp_path):
-    model = _model(name, datasets)
+def test_the_exported_policy_acts_as_predict_over_whole_episodes(name, n_envs, inference_datasets, tmp_path):
+    model = tiny_model(name, inference_datasets)
     model.learn(3)
     onnx = OnnxPolicy(model.export_onnx(tmp_path / f"{name}.onnx"))
     env = _envs(name, n_envs)
@@ -89,8 +60,8 @@ def test_the_exported_policy_acts_as_predict_over_whole_episodes(name, n_envs, d
 
 
 @pytest.mark.parametrize("name", ["vadt", "dt"])
-def test_evaluate_policy_gives_the_same_mean_return_from_both(name, datasets, tmp_path):
-    model = _model(name, datasets)
+def test_evaluate_policy_gives_the_same_mean_return_from_both(name, inference_datasets, tmp_path):
+    model = tiny_model(name, inference_datasets)
     model.learn(3)
     onnx = OnnxPolicy(model.export_onnx(tmp_path / f"{name}.onnx"))
     # SB3's evaluate_policy for V-ADT; sb3_adt's, which feeds the rewards, for DT's return-to-go.
@@ -103,8 +74,8 @@ def test_evaluate_policy_gives_the_same_mean_return_from_both(name, datasets, tm
     assert means[0] == pytest.approx(means[1], rel=1e-5, abs=1e-4)
 
 
-def test_export_writes_a_single_env_observation_without_a_batch(datasets, tmp_path):
-    model = _model("gadt", datasets)
+def test_export_writes_a_single_env_observation_without_a_batch(inference_datasets, tmp_path):
+    model = tiny_model("gadt", inference_datasets)
     onnx = OnnxPolicy(model.export_onnx(tmp_path / "gadt.onnx"))
     env = gym.make("PointMaze_UMaze-v3", continuing_task=False)
     obs, _ = env.reset(seed=0)
@@ -115,15 +86,15 @@ def test_export_writes_a_single_env_observation_without_a_batch(datasets, tmp_pa
     assert onnx.metadata["observation_keys"] == ["achieved_goal", "desired_goal", "observation"]
 
 
-def test_onnx_policy_without_onnxruntime_names_the_extra(datasets, tmp_path, monkeypatch):
-    path = _model("vadt", datasets).export_onnx(tmp_path / "vadt.onnx")
+def test_onnx_policy_without_onnxruntime_names_the_extra(inference_datasets, tmp_path, monkeypatch):
+    path = tiny_model("vadt", inference_datasets).export_onnx(tmp_path / "vadt.onnx")
     monkeypatch.setitem(sys.modules, "onnxruntime", None)
     with pytest.raises(ImportError, match=r"sb3_adt\[onnx\]"):
         OnnxPolicy(path)
 
 
-def test_export_without_onnx_names_the_extra_and_leaves_no_file(datasets, tmp_path, monkeypatch):
-    model = _model("vadt", datasets)
+def test_export_without_onnx_names_the_extra_and_leaves_no_file(inference_datasets, tmp_path, monkeypatch):
+    model = tiny_model("vadt", inference_datasets)
     monkeypatch.setitem(sys.modules, "onnx", None)
     with pytest.raises(ImportError, match=r"sb3_adt\[onnx\]"):
         model.export_onnx(tmp_path / "vadt.onnx")

@@ -6,39 +6,10 @@ import pytest
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from sb3_adt import DT, GADT, HIQL, IQL, VADT
 from sb3_adt.common import export
 from sb3_adt.common.evaluation import predict_takes_rewards
 
-TINY = dict(batch_size=8, warmup_steps=2, seed=0)
-TRANSFORMER = dict(d_model=16, n_layers=2)
-
-
-@pytest.fixture(scope="module")
-def datasets(tmp_path_factory):
-    from sb3_adt.datasets import make_pointmaze_dataset
-    from sb3_adt.datasets.pendulum import make_pendulum_dataset
-
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("MINARI_DATASETS_PATH", str(tmp_path_factory.mktemp("minari")))
-        yield {
-            "pendulum": make_pendulum_dataset("sb3_adt/pendulum-traced-v0", n_episodes=4, seed=0),
-            "maze": make_pointmaze_dataset("umaze", n_steps=3000, episode_length=150),
-        }
-
-
-def _model(name, datasets):
-    if name == "vadt":
-        return VADT(dataset=datasets["pendulum"], context_len=5, critic_steps=20, reward_scale=0.1,
-                    value_prompt_scale=0.1, policy_kwargs=TRANSFORMER, **TINY)  # fmt: skip
-    if name == "dt":
-        return DT(dataset=datasets["pendulum"], context_len=5, return_scale=0.01, policy_kwargs=TRANSFORMER, **TINY)
-    if name == "iql":
-        return IQL(dataset=datasets["pendulum"], critic_steps=20, reward_scale=0.1, batch_size=8, seed=0)
-    if name == "gadt":
-        return GADT(dataset=datasets["maze"], context_len=4, critic_steps=20, critic_batch_size=64, way_steps=10,
-                    policy_kwargs=TRANSFORMER, **TINY)  # fmt: skip
-    return HIQL(dataset=datasets["maze"], critic_steps=20, critic_batch_size=64, way_steps=10, batch_size=8, seed=0)
+from helpers import tiny_model
 
 
 def _envs(name, n_envs):
@@ -71,8 +42,8 @@ def _rollout(model, name, n_envs, steps=60):
 
 @pytest.mark.parametrize("name", ["vadt", "gadt", "dt", "iql", "hiql"])
 @pytest.mark.parametrize("n_envs", [1, 8])
-def test_traced_steps_act_exactly_as_the_eager_steps(name, n_envs, datasets):
-    model = _model(name, datasets)
+def test_traced_steps_act_exactly_as_the_eager_steps(name, n_envs, inference_datasets):
+    model = tiny_model(name, inference_datasets)
     model.learn(3)
     model.policy.traced_predict = False
     eager = _rollout(model, name, n_envs)
@@ -83,8 +54,8 @@ def test_traced_steps_act_exactly_as_the_eager_steps(name, n_envs, datasets):
     assert [step is not None for step in export._TRACED[model.policy].values()] == [True]
 
 
-def test_a_changed_setting_is_a_new_trace_and_a_changed_buffer_is_read(datasets):
-    model = _model("dt", datasets)
+def test_a_changed_setting_is_a_new_trace_and_a_changed_buffer_is_read(inference_datasets):
+    model = tiny_model("dt", inference_datasets)
     model.learn(3)
     first = _rollout(model, "dt", 2)
     model.policy.set_target_return(-50.0)  # a buffer, filled in place: the existing trace reads it
@@ -96,8 +67,8 @@ def test_a_changed_setting_is_a_new_trace_and_a_changed_buffer_is_read(datasets)
     assert not np.array_equal(first, traced)
 
 
-def test_weights_changed_by_training_are_seen_by_the_trace(datasets):
-    model = _model("vadt", datasets)
+def test_weights_changed_by_training_are_seen_by_the_trace(inference_datasets):
+    model = tiny_model("vadt", inference_datasets)
     model.learn(3)
     before = _rollout(model, "vadt", 1)
     model.learn(5, reset_num_timesteps=False)

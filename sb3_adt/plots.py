@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from sb3_adt.common.datasets import observation_to_state
+from sb3_adt.common.datasets import discounted_returns, observation_to_state
 
 
 def _pyplot() -> Any:
@@ -181,11 +181,7 @@ def value_prompt_along(
         normalized = policy.normalize(th.as_tensor(states, dtype=th.float32, device=policy.device))
         value = policy.critic.value(normalized).cpu().numpy().astype(np.float64)
     scaled = rewards * model.reward_scale + model.reward_shift
-    returns = np.zeros_like(scaled)
-    running = 0.0
-    for t in range(len(scaled) - 1, -1, -1):
-        running = scaled[t] + model.gamma * running
-        returns[t] = running
+    returns = discounted_returns(scaled, np.zeros(1, dtype=np.int64), np.array([len(scaled)]), model.gamma)
     scale = float(getattr(model, "value_prompt_scale", 1.0))
     return {"value": value, "prompt": value * scale, "returns": returns, "rewards": rewards}
 

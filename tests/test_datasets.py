@@ -464,3 +464,17 @@ def test_a_recipe_called_again_with_the_same_arguments_returns_its_dataset(minar
     assert again.storage.metadata["sb3_adt_recipe"]["arguments"]["n_episodes"] == 4
     with pytest.raises(DatasetExistsError, match=r"made with n_episodes=4 \(now 5\).*overwrite=True"):
         make_stitch_dataset(n_episodes=5, seed=0, n_ref_episodes=1)
+
+
+def test_default_behavior_files_are_looked_up_in_the_folder_the_environment_names(tmp_path, monkeypatch):
+    from sb3_adt.datasets.mujoco import default_behavior_dir, default_behavior_file
+
+    monkeypatch.delenv("SB3_ADT_BEHAVIOR_DIR", raising=False)
+    assert default_behavior_dir() == Path("behavior")
+    (tmp_path / "hopper-medium-sac.zip").write_bytes(b"")
+    monkeypatch.setenv("SB3_ADT_BEHAVIOR_DIR", str(tmp_path))
+    assert default_behavior_file("hopper", "medium") == tmp_path / "hopper-medium-sac.zip"
+    assert default_behavior_file("hopper", "expert") is None
+    # No replay buffer there: the error names the folder it looked in.
+    with pytest.raises(FileNotFoundError, match=str(tmp_path)):
+        make_mujoco_dataset("hopper", "medium-replay", dataset_id="test/no-replay-v0")

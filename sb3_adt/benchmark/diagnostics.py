@@ -15,6 +15,7 @@ import numpy as np
 import torch as th
 
 from sb3_adt.common.datasets import OfflineData
+from sb3_adt.common.datasets import discounted_returns as episode_discounted_returns
 from sb3_adt.common.losses import effective_sample_share
 from sb3_adt.common.relabel import CHUNK_ROWS, dataset_tensors
 
@@ -31,13 +32,7 @@ def discounted_returns(data: OfflineData, rewards: np.ndarray, gamma: float) -> 
     :param gamma: discount factor
     :return: ``G``, one per row
     """
-    returns = np.zeros(len(rewards), dtype=np.float64)
-    for start, length in zip(data.episode_starts, data.episode_lengths, strict=True):
-        running = 0.0
-        for row in range(start + length - 1, start - 1, -1):
-            running = rewards[row] + gamma * running
-            returns[row] = running
-    return returns
+    return episode_discounted_returns(rewards, data.episode_starts, data.episode_lengths, gamma)
 
 
 def _quantiles(values: np.ndarray) -> dict[str, float]:

@@ -99,6 +99,28 @@ def observation_to_state(
     return observation.reshape(*observation.shape[:n_batch_dims], -1)
 
 
+def discounted_returns(
+    rewards: np.ndarray, episode_starts: np.ndarray, episode_lengths: np.ndarray, gamma: float
+) -> np.ndarray:
+    """
+    The discounted return from each row to its episode's end, ``G_t = r_t + gamma * G_{t+1}``, restarting at every
+    episode (a time-limit cut ends the sum there).
+
+    :param rewards: per-row rewards, (N,)
+    :param episode_starts: first row of each episode, (E,)
+    :param episode_lengths: rows of each episode, (E,)
+    :param gamma: discount factor
+    :return: ``G``, (N,) float64
+    """
+    returns = np.zeros(len(rewards), dtype=np.float64)
+    for start, length in zip(episode_starts, episode_lengths, strict=True):
+        running = 0.0
+        for row in range(start + length - 1, start - 1, -1):
+            running = float(rewards[row]) + gamma * running
+            returns[row] = running
+    return returns
+
+
 def load_minari(dataset: str | minari.MinariDataset, download: bool = False) -> minari.MinariDataset:
     """
     Return a ``MinariDataset`` for an id or pass one through.

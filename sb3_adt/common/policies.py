@@ -372,22 +372,15 @@ class HierarchicalTransformerPolicy(BasePolicy):
         :param steps: per env, the episode's timestep of ``item``
         :return: the window, its timesteps, and the position of ``item`` per env
         """
-        k, n, device = self.context_len, len(lengths), ctx.window.device
-        full = lengths == k
+        k, device = self.context_len, ctx.window.device
         positions = np.minimum(lengths, k - 1)
-        timestep = th.as_tensor(steps, device=device)[:, None]
-        if full.all():
+        if (lengths == k).all():
             # The usual case past the first K steps: every window drops its oldest timestep.
+            timestep = th.as_tensor(steps, device=device)[:, None]
             window = th.cat([ctx.window[:, 1:], item[:, None]], dim=1)
             return window, th.cat([ctx.window_timesteps[:, 1:], timestep], dim=1), positions
-        # Each env takes its own past (shifted by one where full), the item at its position, zeros after it.
-        slots = np.arange(k)
-        index = np.where(slots > positions[:, None], k + 1, slots + full[:, None])
-        index[np.arange(n), positions] = k
-        index_t = th.as_tensor(index, device=device)
-        rows = th.arange(n, device=device)[:, None]
-        window = th.cat([ctx.window, item[:, None], th.zeros_like(item)[:, None]], dim=1)[rows, index_t]
-        times = th.cat([ctx.window_timesteps, timestep, th.zeros_like(timestep)], dim=1)[rows, index_t]
+        to = lambda x: th.as_tensor(x, device=device)  # noqa: E731
+        window, times, _ = export.advance_window(ctx.window, ctx.window_timesteps, item, to(lengths), to(steps))
         return window, times, positions
 
     def _warn_stateless_loop(self) -> None:

@@ -21,6 +21,7 @@ import argparse
 import logging
 import tempfile
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -81,11 +82,50 @@ def d3rlpy_calls(n_envs: int, obs: np.ndarray, context_len: int) -> Callable[[],
     return call
 
 
+def graph_variants(policy: VADTPolicy, ctx: Any, obs: np.ndarray) -> dict[str, Callable[[], None]]:
+    """
+    The traced full-window step called alone, and two variants not used by ``predict``: ``torch.jit.freeze``
+    (the weights become constants, so a trained or loaded model would need a new graph) and ``freeze`` followed by
+    ``optimize_for_inference`` (deprecated by torch; it rewrites each linear as a product with a pre-transposed
+    weight plus a separate bias add). Each variant's largest action difference from the traced step is printed.
+    """
+    from sb3_adt.common import export
+
+    n = len(obs)
+    inputs = (ctx.window, ctx.window_timesteps, th.as_tensor(ctx.lengths), th.as_tensor(ctx.steps), th.zeros(n),
+              th.as_tensor(obs))  # fmt: skip
+    step = export.traced_step(policy, inputs)
+    assert step is not None
+    step.eval()  # freeze needs eval mode; the traced graph itself has no mode-dependent op
+    with th.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        graphs = {"traced step alone": step, "traced step, frozen": th.jit.freeze(step)}
+        graphs["traced step, frozen + optimize_for_inference"] = th.jit.optimize_for_inference(th.jit.freeze(step))
+        reference = step(*inputs)[0]
+        for name, graph in graphs.items():
+            print(f"{n:2d} env{'s' if n > 1 else ' '} | {name:45s} | largest action difference from the traced "
+                  f"step {float((graph(*inputs)[0] - reference).abs().max()):.1e}")  # fmt: skip
+
+    def call(graph: Any) -> Callable[[], None]:
+        def run() -> None:
+            with th.no_grad():
+                graph(*inputs)[0].cpu()
+
+        return run
+
+    return {name: call(graph) for name, graph in graphs.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--calls", type=int, default=2000, help="timed calls per figure")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--skip-d3rlpy", action="store_true")
+    parser.add_argument(
+        "--graph-variants",
+        action="store_true",
+        help="also time the traced step alone, frozen, and frozen with optimize_for_inference",
+    )
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     th.manual_seed(0)
@@ -141,6 +181,8 @@ def main() -> None:
                 policy.transformer(*inputs)[:, -1].cpu()
 
         fns["full-window training forward alone"] = forward
+        if args.graph_variants:
+            fns.update(graph_variants(policy, ctx, obs))
         times: dict[str, list[float]] = {name: [] for name in fns}
         for _ in range(max(1, args.calls // 50)):
             for name, fn in fns.items():

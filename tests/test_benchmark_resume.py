@@ -80,6 +80,9 @@ def test_the_report_marks_missing_runs_and_rebuilds_from_disk(smoke_root, monkey
     assert [r.algorithm for r in results] == ["vadt"]
     table = (out / "table.md").read_text()
     assert "(1 missing)" in table and "1 run(s) of the grid have no result yet" in table
+    # A rebuild ran nothing, so its footer gives the finished runs' own time, not a sitting's.
+    hours = results[0].wall_time_s / 3600
+    assert f"1 run(s) with a result, {hours:.1f} h of run time in all." in table and "sitting" not in table
     assert len(load_results(out)) == 1
 
 

@@ -144,8 +144,10 @@ def markdown_table(
         lines.append(f"| {dataset} | " + " | ".join(row) + " |")
     if missing:
         lines += ["", f"{len(missing)} run(s) of the grid have no result yet; the same command continues them."]
-    if wall_time is not None:
-        lines += ["", f"{len(results)} runs with a result; this sitting took {wall_time:.0f} s."]
+    if results:
+        hours = sum(r.wall_time_s for r in results) / 3600
+        footer = f"{len(results)} run(s) with a result, {hours:.1f} h of run time in all"
+        lines += ["", footer + ("." if wall_time is None else f"; this sitting took {wall_time:.0f} s.")]
     return "\n".join(lines) + "\n"
 
 
@@ -229,7 +231,7 @@ def write_results_page(out: Path, page: Path, suite: str, command: str) -> None:
     text = [
         f"# Results: the `{suite}` suite",
         "",
-        f"- Command: `{command}` (rerun it to continue a grid: finished runs are skipped)",
+        f"- Command: `{command}` (rerun it to continue the grid: finished runs are skipped)",
         f"- Date: {datetime.date.today().isoformat()}",
         f"- Machine: {platform.system()} {platform.release()}, {cpu}, {os.cpu_count()} CPUs, one torch thread per run",
         f"- Versions: {', '.join(versions)}",

@@ -238,7 +238,9 @@ def run_benchmark(
     all_results = [r for r in load_results(out) if (r.algorithm, r.dataset, r.seed) in in_grid]
     have = {(r.algorithm, r.dataset, r.seed) for r in all_results}
     missing_runs = [key for key in grid if key not in have]
-    write_report(all_results, out, suite_name, suite, time.time() - start, missing=missing_runs)
+    # A rebuild ran nothing: its footer gives the runs' own time only.
+    wall_time = None if report_only else time.time() - start
+    write_report(all_results, out, suite_name, suite, wall_time, missing=missing_runs)
     if progress:
         print((out / "table.md").read_text(), flush=True)
     return all_results

@@ -94,6 +94,16 @@ def test_markdown_table_gives_the_papers_numbers_beside_the_rows():
     assert "| hopper-medium-replay | 50.0 | - (1 missing) |" in table
 
 
+def test_the_evaluations_table_averages_each_run_over_its_evaluations():
+    results = [RunResult("vadt", "hopper-medium-replay", "x", seed, final_normalized=final, final_return=1.0,
+                         normalized=curve) for seed, final, curve in [(0, 8.0, [20.0, 30.0, 10.0]),
+                                                                      (1, 30.0, [30.0, 30.0, 30.0])]]  # fmt: skip
+    assert "| hopper-medium-replay | 19.0 ± 11.0 |" in markdown_table(results, "cpu")
+    table = markdown_table(results, "cpu", over_evaluations=True)
+    assert "| hopper-medium-replay | 25.0 ± 5.0 |" in table and "averaged over the run" in table
+    assert "with a result" not in table  # the footer is the final table's
+
+
 def test_a_lock_left_by_a_dead_process_is_taken_over(tmp_path):
     lock = tmp_path / "critic.lock"
     assert _take_lock(lock)

@@ -84,6 +84,7 @@ def write_report(
                 writer.writerow([r.algorithm, r.dataset, r.seed, step, r.mean_returns[i], norm])
     paper = {name: spec.paper for name, spec in suite_spec.datasets.items()} if suite_spec is not None else {}
     (out / "table.md").write_text(markdown_table(results, suite, wall_time, missing=missing, paper=paper))
+    (out / "table_evaluations.md").write_text(markdown_table(results, suite, missing=missing, over_evaluations=True))
     (out / "diagnostics.md").write_text(diagnostics_table(results))
     plot_curves(results, out / "learning_curves.png", suite)
 
@@ -94,11 +95,16 @@ def markdown_table(
     wall_time: float | None = None,
     missing: list[tuple[str, str, int]] | None = None,
     paper: dict[str, dict[str, float]] | None = None,
+    over_evaluations: bool = False,
 ) -> str:
     """
     Datasets as rows, algorithms as columns: final normalized score, mean ± std over seeds (raw return if none),
     with the runs still missing counted in their cell, and the paper's scores on the D4RL dataset of the same
     name in a last column, for orientation.
+
+    :param over_evaluations: score each run by the mean over all of its evaluations instead of its final policy.
+        At small budgets a final policy can jump between behaviours from one evaluation to the next (a hopper
+        that falls early or hops on), so this is the steadier figure; the final one stays the headline.
     """
     missing = missing or []
     paper = {k: v for k, v in (paper or {}).items() if v}
@@ -114,6 +120,11 @@ def markdown_table(
         key = (r.dataset, r.algorithm)
         if r.error:
             failed[key] += 1
+        elif over_evaluations and r.normalized:
+            cells[key].append(float(np.mean(r.normalized)))
+        elif over_evaluations and r.mean_returns:
+            cells[key].append(float(np.mean(r.mean_returns)))
+            raw[key] = True
         elif r.final_normalized is not None:
             cells[key].append(r.final_normalized)
         elif not math.isnan(r.final_return):
@@ -121,8 +132,9 @@ def markdown_table(
             raw[key] = True
     seeds = sorted({r.seed for r in results})
     lines = [
-        f"Suite `{suite}`: normalized score (100 = the dataset's reference max, 0 = its reference min) of the final "
-        f"policy, mean ± std over {len(seeds)} seed(s); `*` marks raw returns (no reference scores).",
+        f"Suite `{suite}`: normalized score (100 = the dataset's reference max, 0 = its reference min) of "
+        + ("each run's evaluations, averaged over the run" if over_evaluations else "the final policy")
+        + f", mean ± std over {len(seeds)} seed(s); `*` marks raw returns (no reference scores).",
         "",
         "| dataset | " + " | ".join(algorithms) + (" | paper, D4RL (not comparable) |" if paper else " |"),
         "|---|" + "---|" * (len(algorithms) + bool(paper)),
@@ -142,6 +154,8 @@ def markdown_table(
         if paper:
             row.append(" · ".join(f"{a} {v:.1f}" for a, v in paper.get(dataset, {}).items()) or "-")
         lines.append(f"| {dataset} | " + " | ".join(row) + " |")
+    if over_evaluations:
+        return "\n".join(lines) + "\n"
     if missing:
         lines += ["", f"{len(missing)} run(s) of the grid have no result yet; the same command continues them."]
     if results:
@@ -239,6 +253,10 @@ def write_results_page(out: Path, page: Path, suite: str, command: str) -> None:
         "## Scores",
         "",
         (out / "table.md").read_text(),
+        "The same runs, each scored by the mean over all of its evaluations (every `eval_freq` actor steps and "
+        "the last): steadier than one final evaluation when a policy still jumps between behaviours.",
+        "",
+        (out / "table_evaluations.md").read_text(),
         "## Critic diagnostics",
         "",
         "Means over seeds, on the dataset's own rows: see `sb3_adt.benchmark.diagnostics` for what each column is.",

@@ -51,6 +51,12 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     "vadt-3tokens": AlgorithmSpec(
         "sb3_adt.vadt:VADT", policy_kwargs={"tokens_per_step": 3}, description="ablation: separate prompt token"
     ),
+    "vadt-context1": AlgorithmSpec(
+        "sb3_adt.vadt:VADT", kwargs={"context_len": 1}, description="probe: no history (context 1)"
+    ),
+    "vadt-qprompt": AlgorithmSpec(
+        "sb3_adt.vadt:VADT", kwargs={"train_prompt": "q"}, description="probe: trained on the prompt Q(s, a)"
+    ),
     "dt": AlgorithmSpec(
         "sb3_adt.dt:DT", uses_critic=False, description="DT: return-to-go prompt, regression loss, no critic"
     ),
@@ -295,6 +301,20 @@ SUITES: dict[str, Suite] = {
         description="about 5 hours on 2 cores over several sittings (resumable), 3 seeds: the paper's architecture "
         "at a CPU budget on MuJoCo medium-replay / medium-expert, PointMaze and the stitch task, with d3rlpy's "
         "IQL and DT on the same data",
+    ),
+    "probes": Suite(
+        datasets={"hopper-medium-replay": _cpu_mujoco("hopper", "medium-replay")},
+        algorithms=("vadt", "vadt-context1", "vadt-noprompt", "iql"),
+        steps=3000,
+        critic_steps=60_000,
+        eval_freq=1000,
+        n_eval_episodes=10,
+        common={"batch_size": 64, "critic_batch_size": 256, "warmup_steps": 300, "context_len": 20},
+        transformer={"d_model": 128, "n_layers": 3, "n_heads": 1, "dropout": 0.1},
+        mlp={"net_arch": [256, 256]},
+        seeds=3,
+        description="about 1 hour on 2 cores: the cpu suite's hopper medium-replay with a 60k-step critic, for "
+        "what a longer-trained critic changes for IQL and for V-ADT with and without its history and prompt",
     ),
     "paper": Suite(
         datasets={

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import minari
@@ -250,6 +250,29 @@ class Suite:
 _CORE = ("vadt", "dt", "iql")
 _ABLATIONS = ("vadt-noprompt", "vadt-regression", "vadt-3tokens")
 
+#: The `cpu` suite; the `probes` suite is the same budget with a longer-trained critic.
+_CPU = Suite(
+    datasets={
+        **{f"{env}-medium-replay": _cpu_mujoco(env, "medium-replay") for env in ("hopper", "walker2d", "halfcheetah")},
+        **{f"{env}-medium-expert": _cpu_mujoco(env, "medium-expert") for env in ("hopper", "walker2d")},
+        "pointmaze-medium": _cpu_pointmaze("medium", 600),
+        "pointmaze-large": _cpu_pointmaze("large", 800),
+        "stitch": _stitch("bench/stitch-v0", 200),
+    },
+    algorithms=_CORE + GOAL_ALGORITHMS + PEER_ALGORITHMS,
+    steps=3000,
+    critic_steps=20_000,
+    eval_freq=1000,
+    n_eval_episodes=10,
+    common={"batch_size": 64, "critic_batch_size": 256, "warmup_steps": 300, "context_len": 20},
+    transformer={"d_model": 128, "n_layers": 3, "n_heads": 1, "dropout": 0.1},
+    mlp={"net_arch": [256, 256]},
+    seeds=3,
+    description="about 5 hours on 2 cores over several sittings (resumable), 3 seeds: the paper's architecture "
+    "at a CPU budget on MuJoCo medium-replay / medium-expert, PointMaze and the stitch task, with d3rlpy's "
+    "IQL and DT on the same data",
+)
+
 SUITES: dict[str, Suite] = {
     "smoke": Suite(
         datasets={"stitch": _stitch("bench/stitch-smoke-v0", 60), "pendulum": _pendulum("bench/pendulum-smoke-v0", 8)},
@@ -278,41 +301,12 @@ SUITES: dict[str, Suite] = {
         mlp={"net_arch": [256, 256]},
         description="< 40 minutes on 2 cores, one seed: V-ADT, DT, IQL and the three ablations on two small tasks",
     ),
-    "cpu": Suite(
-        datasets={
-            **{
-                f"{env}-medium-replay": _cpu_mujoco(env, "medium-replay")
-                for env in ("hopper", "walker2d", "halfcheetah")
-            },
-            **{f"{env}-medium-expert": _cpu_mujoco(env, "medium-expert") for env in ("hopper", "walker2d")},
-            "pointmaze-medium": _cpu_pointmaze("medium", 600),
-            "pointmaze-large": _cpu_pointmaze("large", 800),
-            "stitch": _stitch("bench/stitch-v0", 200),
-        },
-        algorithms=_CORE + GOAL_ALGORITHMS + PEER_ALGORITHMS,
-        steps=3000,
-        critic_steps=20_000,
-        eval_freq=1000,
-        n_eval_episodes=10,
-        common={"batch_size": 64, "critic_batch_size": 256, "warmup_steps": 300, "context_len": 20},
-        transformer={"d_model": 128, "n_layers": 3, "n_heads": 1, "dropout": 0.1},
-        mlp={"net_arch": [256, 256]},
-        seeds=3,
-        description="about 5 hours on 2 cores over several sittings (resumable), 3 seeds: the paper's architecture "
-        "at a CPU budget on MuJoCo medium-replay / medium-expert, PointMaze and the stitch task, with d3rlpy's "
-        "IQL and DT on the same data",
-    ),
-    "probes": Suite(
+    "cpu": _CPU,
+    "probes": replace(
+        _CPU,
         datasets={"hopper-medium-replay": _cpu_mujoco("hopper", "medium-replay")},
         algorithms=("vadt", "vadt-context1", "vadt-noprompt", "iql"),
-        steps=3000,
         critic_steps=60_000,
-        eval_freq=1000,
-        n_eval_episodes=10,
-        common={"batch_size": 64, "critic_batch_size": 256, "warmup_steps": 300, "context_len": 20},
-        transformer={"d_model": 128, "n_layers": 3, "n_heads": 1, "dropout": 0.1},
-        mlp={"net_arch": [256, 256]},
-        seeds=3,
         description="about 1 hour on 2 cores: the cpu suite's hopper medium-replay with a 60k-step critic, for "
         "what a longer-trained critic changes for IQL and for V-ADT with and without its history and prompt",
     ),

@@ -179,3 +179,16 @@ def test_the_results_page_keeps_the_notes_written_below_its_marker(smoke_root, m
     page.write_text(text + "\nV-ADT is ahead here because of X.\n")
     write_results_page(out, page, "smoke", "python -m sb3_adt.benchmark --suite smoke")
     assert page.read_text().split(NOTES_MARKER, 1)[1].strip() == "V-ADT is ahead here because of X."
+
+
+def test_the_probes_suite_is_the_cpu_budget_with_a_longer_critic_and_its_probes_change_one_setting():
+    from sb3_adt.benchmark.training import build_kwargs
+
+    cpu, probes = SUITES["cpu"], SUITES["probes"]
+    assert probes.critic_steps == 60_000 and cpu.critic_steps == 20_000
+    assert (probes.steps, probes.common, probes.transformer) == (cpu.steps, cpu.common, cpu.transformer)
+    dataset = probes.datasets["hopper-medium-replay"]
+    assert dataset == cpu.datasets["hopper-medium-replay"]
+    base = build_kwargs(probes, "vadt", dataset, 0)
+    for algorithm, changed in [("vadt-context1", {"context_len": 1}), ("vadt-qprompt", {"train_prompt": "q"})]:
+        assert build_kwargs(probes, algorithm, dataset, 0) == {**base, **changed}

@@ -6,7 +6,8 @@ run, and writes the report.
 A grid may take longer than one sitting. Each finished run is written to ``runs/<algorithm>/<dataset>/seed_<k>/
 result.json`` as soon as it ends, and the same command run again skips the runs that have a result (failed ones too,
 unless ``retry_failed``), so the grid continues where it stopped. The report is rebuilt from every result on disk and
-marks what is missing.
+marks what is missing. Within a run, :mod:`sb3_adt.benchmark.checkpoint` keeps the state of its last evaluation,
+so that a run stopped mid-way goes on from there.
 """
 
 from __future__ import annotations

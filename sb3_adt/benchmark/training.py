@@ -48,6 +48,7 @@ class RunResult:
     diagnostics: dict[str, Any] = field(default_factory=dict)
     log_dir: str = ""
     error: str | None = None
+    resumed_at: list[int] = field(default_factory=list)
 
 
 def build_kwargs(suite: Suite, algorithm: str, dataset: DatasetSpec, seed: int) -> dict[str, Any]:
@@ -232,23 +233,52 @@ def train_and_evaluate(
         steps, returns = import_object(spec.path)(data, settings, budget, seed, evaluate)
         result.steps, result.mean_returns = steps, [float(np.mean(r)) for r in returns]
     else:
+        from sb3_adt.benchmark import checkpoint
+
         cls = import_object(spec.path)
+        key = {"algorithm": algorithm, "dataset_id": dataset.dataset_id, "seed": seed, "steps": suite.steps,
+               "eval_freq": freq, "n_eval_episodes": n_eval_episodes, "kwargs": kwargs}  # fmt: skip
+        resume = checkpoint.load_checkpoint(out_dir, key)
         # The model holds an env of its own only because SB3's callbacks require one; training never steps it.
-        model = cls(dataset=data, env=Monitor(gym.make(eval_spec)), **kwargs)
-        model.set_logger(configure(out_dir, ["stdout", "csv", "json"] if verbose else ["csv", "json"]))
-        if spec.uses_critic and critic_dir is not None:
-            result.critic_cached = pretrain_or_load_critic(model, critic_dir, dataset.dataset_id, seed)
-        elif spec.uses_critic:
-            model.pretrain_critic()
-        result.critic_time_s = time.time() - start
-        if spec.uses_critic and not dataset.goal:
-            result.diagnostics = critic_diagnostics(model)
+        if resume is None:
+            model = cls(dataset=data, env=Monitor(gym.make(eval_spec)), **kwargs)
+            log_dir = out_dir
+        else:
+            device = kwargs.get("device", "auto")
+            model = cls.load(  # type: ignore[attr-defined]
+                resume["model_path"], env=Monitor(gym.make(eval_spec)), device=device, dataset=data
+            )
+            checkpoint.set_env_rng_states(eval_env, resume["env_rng"])
+            result.resumed_at = [*resume["resumed_at"], model.num_timesteps]
+            result.critic_cached, result.critic_time_s = resume["critic_cached"], resume["critic_time_s"]
+            result.diagnostics = resume["diagnostics"]
+            start -= resume["elapsed_s"]
+            # SB3's logger truncates its files: the logs of each sitting after the first go to a folder of their own.
+            log_dir = os.path.join(out_dir, f"resumed_at_{model.num_timesteps}")
+        model.set_logger(configure(log_dir, ["stdout", "csv", "json"] if verbose else ["csv", "json"]))
+        if resume is None:
+            if spec.uses_critic and critic_dir is not None:
+                result.critic_cached = pretrain_or_load_critic(model, critic_dir, dataset.dataset_id, seed)
+            elif spec.uses_critic:
+                model.pretrain_critic()
+            result.critic_time_s = time.time() - start
+            if spec.uses_critic and not dataset.goal:
+                result.diagnostics = critic_diagnostics(model)
         normalize = None if refs is None else (lambda r: 100.0 * (r - refs[0]) / (refs[1] - refs[0]))
         callback = RewardFeedingEvalCallback(
             eval_env, n_eval_episodes=n_eval_episodes, eval_freq=freq, log_path=out_dir, deterministic=True,
             verbose=0, warn=False, normalize=normalize,
         )  # fmt: skip
-        model.learn(suite.steps, callback=callback, log_interval=max(1, freq // 2))
+        if resume is not None:
+            checkpoint.restore_eval_callback(callback, resume)
+        saver = checkpoint.RunCheckpoint(
+            out_dir, callback, eval_env, key, total_steps=suite.steps,
+            extra=lambda: {"critic_cached": result.critic_cached, "critic_time_s": result.critic_time_s,
+                           "diagnostics": result.diagnostics, "resumed_at": result.resumed_at,
+                           "elapsed_s": time.time() - start},
+        )  # fmt: skip
+        model.learn(suite.steps - model.num_timesteps, callback=[callback, saver], log_interval=max(1, freq // 2),
+                    reset_num_timesteps=resume is None)  # fmt: skip
         if suite.steps % freq != 0:
             callback.evaluate_now()
         sampler = getattr(model, "_segment_sampler", None)
@@ -259,6 +289,7 @@ def train_and_evaluate(
         model.env.close()
         # The trained model, for pictures and further evaluation (sb3_adt.plots, evaluate_policy on a load).
         model.save(Path(out_dir) / "model.zip")
+        checkpoint.remove_checkpoint(out_dir)
         result.steps = [int(s) for s in callback.evaluations_timesteps]
         result.mean_returns = [float(np.mean(r)) for r in callback.evaluations_results]
         returns = callback.evaluations_results

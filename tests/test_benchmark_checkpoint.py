@@ -1,0 +1,109 @@
+"""A benchmark run stopped between two evaluations goes on from its last one, and ends as an uninterrupted run."""
+
+import json
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_adt.benchmark import checkpoint
+from sb3_adt.benchmark.runner import run_benchmark, run_dir
+
+
+class Killed(BaseException):
+    """Stands for the end of a sitting: not an Exception, so the runner does not record it as a failed run."""
+
+
+@pytest.fixture
+def in_process(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    monkeypatch.setitem(sys.modules, "ray", None)
+    return tmp_path
+
+
+def _run(out, algorithm):
+    # Pendulum: every reset draws the start angle, so the evaluation env's generator must be restored too.
+    (result,) = run_benchmark("smoke", [algorithm], ["pendulum"], seeds=1, out=out, progress=False)
+    return result
+
+
+def _weights(out, algorithm):
+    from sb3_adt.benchmark.suites import ALGORITHMS, import_object
+
+    model = import_object(ALGORITHMS[algorithm].path).load(run_dir(out, algorithm, "pendulum", 0) / "model.zip")
+    return model.policy.state_dict()
+
+
+def _interrupt_after_first_checkpoint(monkeypatch):
+    save = checkpoint.RunCheckpoint.save
+
+    def save_then_stop(self):
+        save(self)
+        raise Killed
+
+    monkeypatch.setattr(checkpoint.RunCheckpoint, "save", save_then_stop)
+
+
+@pytest.mark.parametrize("algorithm", ["vadt", "dt"])
+def test_a_run_stopped_after_an_evaluation_resumes_there_and_ends_as_an_uninterrupted_run(
+    in_process, monkeypatch, algorithm
+):
+    reference = _run(in_process / "reference", algorithm)
+    assert reference.resumed_at == []
+    assert not (run_dir(in_process / "reference", algorithm, "pendulum", 0) / "checkpoint").exists()
+
+    out = in_process / "stopped"
+    with monkeypatch.context() as patch:
+        _interrupt_after_first_checkpoint(patch)
+        with pytest.raises(Killed):
+            _run(out, algorithm)
+    folder = run_dir(out, algorithm, "pendulum", 0)
+    assert not (folder / "result.json").exists()
+    state = json.loads((folder / "checkpoint" / "state.json").read_text())
+    assert state["num_timesteps"] == 20 and state["evaluations_timesteps"] == [20]
+
+    resumed = _run(out, algorithm)
+    assert resumed.resumed_at == [20]
+    assert resumed.steps == reference.steps == [20, 40]
+    assert resumed.final_returns == reference.final_returns
+    assert resumed.mean_returns == reference.mean_returns
+    assert resumed.diagnostics == reference.diagnostics
+    ours, theirs = _weights(out, algorithm), _weights(in_process / "reference", algorithm)
+    assert ours.keys() == theirs.keys() and all(th.equal(ours[k], theirs[k]) for k in ours)
+    # The finished run keeps no checkpoint, and the second sitting's logs did not overwrite the first one's.
+    assert not (folder / "checkpoint").exists()
+    assert (folder / "progress.csv").exists() and (folder / "resumed_at_20" / "progress.csv").exists()
+
+
+def test_a_checkpoint_written_with_other_settings_is_not_resumed(in_process, monkeypatch):
+    out = in_process / "out"
+    with monkeypatch.context() as patch:
+        _interrupt_after_first_checkpoint(patch)
+        with pytest.raises(Killed):
+            _run(out, "dt")
+    state_file = run_dir(out, "dt", "pendulum", 0) / "checkpoint" / "state.json"
+    state = json.loads(state_file.read_text())
+    state["key"]["steps"] = 4000  # as if the suite's budget had changed since
+    state_file.write_text(json.dumps(state))
+    assert _run(out, "dt").resumed_at == []
+
+
+def test_the_env_generators_round_trip_through_the_checkpoint_state():
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+    for env_id in ("Pendulum-v1", "PointMaze_Medium-v3"):
+        a, b = gym.make(env_id), gym.make(env_id)
+        a.reset(seed=3)
+        a.reset()
+        states = json.loads(json.dumps(checkpoint.env_rng_states(a)))
+        # PointMaze holds the point robot's env beside its own: two generators.
+        assert len(states) == (2 if "Maze" in env_id else 1)
+        b.reset(seed=99)
+        checkpoint.set_env_rng_states(b, states)
+        obs_a, obs_b = a.reset()[0], b.reset()[0]
+        flat_a = np.concatenate([np.ravel(v) for v in (obs_a.values() if isinstance(obs_a, dict) else [obs_a])])
+        flat_b = np.concatenate([np.ravel(v) for v in (obs_b.values() if isinstance(obs_b, dict) else [obs_b])])
+        assert np.array_equal(flat_a, flat_b)

@@ -107,3 +107,32 @@ def test_the_env_generators_round_trip_through_the_checkpoint_state():
         flat_a = np.concatenate([np.ravel(v) for v in (obs_a.values() if isinstance(obs_a, dict) else [obs_a])])
         flat_b = np.concatenate([np.ravel(v) for v in (obs_b.values() if isinstance(obs_b, dict) else [obs_b])])
         assert np.array_equal(flat_a, flat_b)
+
+
+@pytest.mark.parametrize("algorithm", ["d3rlpy-iql", "d3rlpy-dt"])
+def test_a_d3rlpy_peer_run_stopped_after_an_evaluation_resumes_there_and_ends_as_an_uninterrupted_run(
+    in_process, monkeypatch, algorithm
+):
+    pytest.importorskip("d3rlpy")
+    reference = _run(in_process / "reference", algorithm)
+    out = in_process / "stopped"
+    save = checkpoint.PeerCheckpoint.save
+
+    def save_then_stop(self, *args):
+        save(self, *args)
+        raise Killed
+
+    with monkeypatch.context() as patch:
+        patch.setattr(checkpoint.PeerCheckpoint, "save", save_then_stop)
+        with pytest.raises(Killed):
+            _run(out, algorithm)
+    folder = run_dir(out, algorithm, "pendulum", 0)
+    first = json.loads((folder / "checkpoint" / "state.json").read_text())["steps"]
+    assert len(first) == 1 and not (folder / "result.json").exists()
+
+    resumed = _run(out, algorithm)
+    assert resumed.resumed_at == first and reference.resumed_at == []
+    assert resumed.steps == reference.steps and len(resumed.steps) == 2
+    assert resumed.final_returns == reference.final_returns
+    assert resumed.mean_returns == reference.mean_returns
+    assert not (folder / "checkpoint").exists()

@@ -6,12 +6,14 @@ After every evaluation, :class:`RunCheckpoint` writes ``checkpoint/`` in the run
 the optimizer and the training random state, so that ``load`` then ``learn(..., reset_num_timesteps=False)`` goes on
 bit for bit) and ``state.json`` (the evaluations so far and the evaluation env's random generators). A run started
 again finds it and goes on from that evaluation, and ends with the result an uninterrupted run would have had.
+A d3rlpy peer run does the same through :class:`PeerCheckpoint`.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import random
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -149,5 +151,71 @@ class RunCheckpoint(BaseCallback):
         tmp.write_text(json.dumps(state, default=str))
         os.replace(tmp, self.directory / STATE_FILE)
         for old in self.directory.glob("model_*.zip"):
+            if old.name != name:
+                old.unlink(missing_ok=True)
+
+
+class PeerCheckpoint:
+    """
+    The checkpoint of a d3rlpy peer run (:mod:`sb3_adt.benchmark.peers`), written after each evaluation: the whole
+    algorithm pickled with cloudpickle (d3rlpy's own ``save_model`` leaves out the step counter, and its warm-up
+    schedule is a lambda that plain pickle refuses), the global random states d3rlpy samples its batches and
+    dropout from, and the evaluations so far with the evaluation env's generators.
+
+    :param run_dir: the run's folder (the checkpoint goes to ``run_dir/checkpoint``)
+    :param key: the run's settings; a checkpoint with another key is not resumed
+    :param eval_env: the evaluation env
+    :param extra: returns more of the run's state to keep (time spent so far)
+    """
+
+    def __init__(
+        self, run_dir: str | os.PathLike, key: dict[str, Any], eval_env: gym.Env, extra: Callable[[], dict[str, Any]]
+    ) -> None:
+        self.run_dir, self.directory = Path(run_dir), Path(run_dir) / CHECKPOINT_DIR
+        self.key, self.eval_env, self.extra = key, eval_env, extra
+        self.resumed_at: list[int] = []
+        self.elapsed_before = 0.0  # seconds the earlier sittings of the run took
+
+    def load(self) -> tuple[Any, list[int], list[list[float]]] | None:
+        """
+        The algorithm, steps and returns of the last checkpoint, with the random states put back, or None. Call it
+        after seeding and building, right before training goes on.
+        """
+        import cloudpickle
+        import torch as th
+
+        state = load_checkpoint(self.run_dir, self.key)
+        if state is None:
+            return None
+        with open(state["model_path"], "rb") as f:
+            algo, rng = cloudpickle.load(f)
+        np.random.set_state(rng["numpy"])
+        random.setstate(rng["python"])
+        th.set_rng_state(rng["torch"])
+        set_env_rng_states(self.eval_env, state["env_rng"])
+        self.resumed_at = [*state["resumed_at"], int(state["steps"][-1])]
+        self.elapsed_before = float(state.get("elapsed_s", 0.0))
+        return algo, [int(t) for t in state["steps"]], [list(r) for r in state["returns"]]
+
+    def save(self, algo: Any, steps: list[int], returns: list[list[float]]) -> None:
+        """Write the algorithm and random states, then the state that names them, then remove the older file."""
+        import cloudpickle
+        import torch as th
+
+        self.directory.mkdir(parents=True, exist_ok=True)
+        name = f"algo_{steps[-1]}.pkl"
+        rng = {"numpy": np.random.get_state(), "python": random.getstate(), "torch": th.get_rng_state()}
+        with open(self.directory / f"{name}.tmp", "wb") as f:
+            cloudpickle.dump((algo, rng), f)
+        os.replace(self.directory / f"{name}.tmp", self.directory / name)
+        state = {
+            **self.extra(), "key": self.key, "model": name, "steps": [int(t) for t in steps],
+            "returns": [[float(r) for r in rs] for rs in returns], "resumed_at": self.resumed_at,
+            "env_rng": env_rng_states(self.eval_env),
+        }  # fmt: skip
+        tmp = self.directory / f"{STATE_FILE}.tmp"
+        tmp.write_text(json.dumps(state, default=str))
+        os.replace(tmp, self.directory / STATE_FILE)
+        for old in self.directory.glob("algo_*.pkl"):
             if old.name != name:
                 old.unlink(missing_ok=True)

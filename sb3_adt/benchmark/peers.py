@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_adt.benchmark.checkpoint import PeerCheckpoint
 from sb3_adt.common.datasets import OfflineData
 
 #: d3rlpy's version the peers were written against (its config names change between minor versions).
@@ -92,24 +93,39 @@ def _fit_and_evaluate(
     total_steps: int,
     n_evaluations: int,
     evaluate: Callable[[Any], Any],
-    policy: Callable[[], D3rlpyPolicy],
+    policy: Callable[[Any], D3rlpyPolicy],
+    checkpoint: PeerCheckpoint | None = None,
 ) -> tuple[list[int], list[list[float]]]:
-    """Fit in ``n_evaluations`` equal chunks, evaluating after each; returns the steps and the episode returns."""
-    steps, returns = [], []
+    """
+    Fit in ``n_evaluations`` equal chunks, evaluating after each; returns the steps and the episode returns. With a
+    checkpoint, each evaluation but the last is saved, and a saved run goes on from its last evaluation.
+    """
+    steps: list[int] = []
+    returns: list[list[float]] = []
+    resumed = None if checkpoint is None else checkpoint.load()
+    if resumed is not None:
+        algo, steps, returns = resumed
     chunk = max(1, total_steps // n_evaluations)
-    done = 0
+    done = steps[-1] if steps else 0
     while done < total_steps:
         n = min(chunk, total_steps - done)
         algo.fit(dataset, n_steps=n, n_steps_per_epoch=n, show_progress=False, save_interval=10**9,
                  logger_adapter=d3rlpy.logging.NoopAdapterFactory())  # fmt: skip
         done += n
         steps.append(done)
-        returns.append(evaluate(policy()))
+        returns.append(evaluate(policy(algo)))
+        if checkpoint is not None and done < total_steps:
+            checkpoint.save(algo, steps, returns)
     return steps, returns
 
 
 def train_d3rlpy_iql(
-    data: OfflineData, settings: dict[str, Any], budget: dict[str, Any], seed: int, evaluate: Callable[[Any], Any]
+    data: OfflineData,
+    settings: dict[str, Any],
+    budget: dict[str, Any],
+    seed: int,
+    evaluate: Callable[[Any], Any],
+    checkpoint: PeerCheckpoint | None = None,
 ) -> tuple[list[int], list[list[float]]]:
     """
     d3rlpy's IQL: ``critic_steps`` joint updates (its critic and actor learn together) at the critic batch size,
@@ -121,6 +137,7 @@ def train_d3rlpy_iql(
     :param budget: ``critic_steps``, ``critic_batch_size``, ``net_arch``, ``n_evaluations``
     :param seed: the run's seed
     :param evaluate: a policy -> its evaluation episodes' returns
+    :param checkpoint: where the run is saved after each evaluation, and resumed from (None: not saved)
     """
     d3rlpy = import_d3rlpy()
     d3rlpy.seed(seed)
@@ -136,11 +153,16 @@ def train_d3rlpy_iql(
     ).create(device="cpu:0")  # fmt: skip
     dataset = mdp_dataset(d3rlpy, data)
     return _fit_and_evaluate(d3rlpy, algo, dataset, budget["critic_steps"], budget["n_evaluations"], evaluate,
-                             lambda: D3rlpyPolicy(algo))  # fmt: skip
+                             D3rlpyPolicy, checkpoint)  # fmt: skip
 
 
 def train_d3rlpy_dt(
-    data: OfflineData, settings: dict[str, Any], budget: dict[str, Any], seed: int, evaluate: Callable[[Any], Any]
+    data: OfflineData,
+    settings: dict[str, Any],
+    budget: dict[str, Any],
+    seed: int,
+    evaluate: Callable[[Any], Any],
+    checkpoint: PeerCheckpoint | None = None,
 ) -> tuple[list[int], list[list[float]]]:
     """
     d3rlpy's DecisionTransformer with sb3_adt's DT settings: ``steps`` updates at ``batch_size``, context, width,
@@ -152,6 +174,7 @@ def train_d3rlpy_dt(
     :param budget: ``steps``, ``batch_size``, ``context_len``, ``warmup_steps``, ``transformer``, ``n_evaluations``
     :param seed: the run's seed
     :param evaluate: a policy -> its evaluation episodes' returns
+    :param checkpoint: where the run is saved after each evaluation, and resumed from (None: not saved)
     """
     d3rlpy = import_d3rlpy()
     d3rlpy.seed(seed)
@@ -174,4 +197,4 @@ def train_d3rlpy_dt(
     dataset = mdp_dataset(d3rlpy, data)
     target = float(data.episode_returns().max())
     return _fit_and_evaluate(d3rlpy, algo, dataset, budget["steps"], budget["n_evaluations"], evaluate,
-                             lambda: D3rlpyPolicy(algo, target_return=target))  # fmt: skip
+                             lambda algo: D3rlpyPolicy(algo, target_return=target), checkpoint)  # fmt: skip

@@ -230,7 +230,17 @@ def train_and_evaluate(
             "n_evaluations": max(1, suite.steps // freq),
         }  # fmt: skip
         settings = {**dataset.settings(algorithm.split("-", 1)[1]), **({"reward_scale": scale} if scale else {})}
-        steps, returns = import_object(spec.path)(data, settings, budget, seed, evaluate)
+        from sb3_adt.benchmark import checkpoint
+
+        key = {"algorithm": algorithm, "dataset_id": dataset.dataset_id, "seed": seed, "budget": budget,
+               "settings": settings, "n_eval_episodes": n_eval_episodes}  # fmt: skip
+        peer_saver = checkpoint.PeerCheckpoint(
+            out_dir, key, eval_env, extra=lambda: {"elapsed_s": time.time() - start + peer_saver.elapsed_before}
+        )
+        steps, returns = import_object(spec.path)(data, settings, budget, seed, evaluate, checkpoint=peer_saver)
+        start -= peer_saver.elapsed_before
+        result.resumed_at = peer_saver.resumed_at
+        checkpoint.remove_checkpoint(out_dir)
         result.steps, result.mean_returns = steps, [float(np.mean(r)) for r in returns]
     else:
         from sb3_adt.benchmark import checkpoint

@@ -2,6 +2,7 @@
 
 import json
 import sys
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -136,3 +137,51 @@ def test_a_d3rlpy_peer_run_stopped_after_an_evaluation_resumes_there_and_ends_as
     assert resumed.final_returns == reference.final_returns
     assert resumed.mean_returns == reference.mean_returns
     assert not (folder / "checkpoint").exists()
+
+
+@pytest.mark.parametrize("algorithm", ["vadt", "gadt"])
+def test_a_critic_pretraining_stopped_part_way_goes_on_and_ends_with_the_uninterrupted_critic(
+    in_process, monkeypatch, algorithm
+):
+    from sb3_adt.benchmark import training
+    from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, import_object, load_offline_data
+
+    suite = SUITES["smoke"]
+    spec = suite.datasets["stitch"]
+    if algorithm == "gadt":  # the HIQL critic and high-level policy, on a small PointMaze with the cpu suite's settings
+        umaze = {"maze": "umaze", "n_steps": 3000, "episode_length": 150}
+        spec = replace(SUITES["cpu"].datasets["pointmaze-medium"], dataset_id="test/pm-umaze-v0", recipe_kwargs=umaze)
+    data, _, _ = load_offline_data(spec)
+    kwargs = training.build_kwargs(suite, algorithm, spec, 0)
+
+    def model():
+        return import_object(ALGORITHMS[algorithm].path)(dataset=data, **kwargs)
+
+    reference = model()
+    assert not training.pretrain_or_load_critic(reference, in_process / "reference", "d", 0)
+
+    save, calls = training._save_partial_critic, []
+
+    def save_then_stop(*args):
+        save(*args)
+        calls.append(args[0]._critic_num_timesteps)
+        if len(calls) == 2:
+            raise Killed
+
+    stopped = model()
+    with monkeypatch.context() as patch:
+        patch.setattr(training, "_save_partial_critic", save_then_stop)
+        with pytest.raises(Killed):
+            training.pretrain_or_load_critic(stopped, in_process / "stopped", "d", 0)
+    assert calls == [3, 6] and not stopped.critic_pretrained
+    (partial,) = (in_process / "stopped").glob("*.partial.pt")
+
+    # A new process: a new model, the lock of the dead run taken over, the partial critic continued from step 6.
+    resumed = model()
+    assert not training.pretrain_or_load_critic(resumed, in_process / "stopped", "d", 0)
+    assert resumed._critic_num_timesteps == reference._critic_num_timesteps == suite.critic_steps
+    assert not partial.exists()
+    ours, theirs = resumed.policy.state_dict(), reference.policy.state_dict()
+    assert all(th.equal(ours[k], theirs[k]) for k in ours)
+    # The critic only: its partial save leaves the low level untouched, so the actor starts as a fresh one.
+    assert any(not k.startswith(("critic.", "state_", "goal_")) for k in ours)

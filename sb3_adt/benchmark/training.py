@@ -122,15 +122,55 @@ def pretrain_or_load_critic(model: Any, cache_dir: str | os.PathLike, dataset_id
         model._critic_num_timesteps = model.critic_steps
         model.critic_pretrained = True
         return True
+    # A pretraining stopped part-way (the HIQL critic takes 20-45 minutes) goes on from its last partial save.
+    partial = path.with_suffix(".partial.pt")
     try:
-        model.pretrain_critic()
+        if partial.exists():
+            _load_partial_critic(model, partial)
+        model.pretrain_critic(checkpoint=lambda m: _save_partial_critic(m, partial, keys),
+                              checkpoint_every=max(1, model.critic_steps // 20))  # fmt: skip
         own = model.policy.state_dict()
         # Written under another name and renamed, so that a run interrupted while writing leaves no half file.
         th.save({k: own[k].detach().clone() for k in keys}, f"{path}.tmp")
         os.replace(f"{path}.tmp", path)
+        partial.unlink(missing_ok=True)
     finally:
         lock.unlink(missing_ok=True)
     return False
+
+
+def _optimizer(model: Any, name: str) -> Any:
+    target = model
+    for part in name.split("."):
+        target = getattr(target, part)
+    return target
+
+
+def _save_partial_critic(model: Any, path: Path, keys: list[str]) -> None:
+    # The critic's weights (targets and high-level policy included), its optimizers, its step and its random
+    # state: what pretrain_critic needs to go on exactly.
+    import torch as th
+
+    own = model.policy.state_dict()
+    state = {
+        "policy": {k: own[k].detach().clone() for k in keys},
+        "optimizers": {name: _optimizer(model, name).state_dict() for name in model._critic_optimizer_names()},
+        "steps": int(model._critic_num_timesteps),
+        "rng": model._get_rng_state(),
+    }
+    th.save(state, f"{path}.tmp")
+    os.replace(f"{path}.tmp", path)
+
+
+def _load_partial_critic(model: Any, path: Path) -> None:
+    import torch as th
+
+    state = th.load(path, map_location=model.device, weights_only=True)
+    model.policy.load_state_dict(state["policy"], strict=False)
+    for name, optimizer_state in state["optimizers"].items():
+        _optimizer(model, name).load_state_dict(optimizer_state)
+    model._critic_num_timesteps = state["steps"]
+    model._pending_rng_state = state["rng"]
 
 
 def _take_lock(lock: Path) -> bool:

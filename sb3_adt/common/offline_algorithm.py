@@ -7,7 +7,7 @@ import math
 import os
 import pathlib
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any, Literal, TypeVar, cast
 
 import minari
@@ -83,6 +83,8 @@ class OfflineAlgorithm(BaseAlgorithm):
     policy_class: type[HierarchicalTransformerPolicy]
     # The random state read by ``load``, applied by the next ``learn`` (see _get_rng_state).
     _pending_rng_state: dict | None = None
+    # The critic's sampler while ``pretrain_critic`` runs (its state is saved by a checkpoint taken then).
+    _critic_sampler: Any = None
     # Policy arguments that rebuild the layout of a zip saved by an older sb3_adt (set by ``load``, saved again).
     _legacy_policy_kwargs: dict[str, Any] = {}
 
@@ -190,7 +192,7 @@ class OfflineAlgorithm(BaseAlgorithm):
         self.policy.set_state_normalization(*data.state_stats(self.policy.state_keys))
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "data", "_segment_sampler", "_pending_rng_state"]
+        return [*super()._excluded_save_params(), "data", "_segment_sampler", "_critic_sampler", "_pending_rng_state"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer", *self._critic_optimizer_names()], []
@@ -268,12 +270,15 @@ class OfflineAlgorithm(BaseAlgorithm):
     def _get_rng_state(self) -> dict[str, Any]:
         """
         The random state training continues from, JSON-serializable (it is saved in the zip's ``data``): torch's
-        generator (dropout) and the segment sampler's. The critic's sampler is not needed: pretraining runs
-        whole within one ``learn``, before any callback can save.
+        generator (dropout) and the segment sampler's, and the critic sampler's while ``pretrain_critic`` runs
+        (a checkpoint taken by its ``checkpoint`` argument).
         """
         if self._pending_rng_state is not None:
             return self._pending_rng_state  # Loaded and not trained since.
-        return save_util.training_rng_state(self.device, self._segment_sampler)
+        state = save_util.training_rng_state(self.device, self._segment_sampler)
+        if self._critic_sampler is not None:
+            state["critic_sampler"] = self._critic_sampler.get_rng_state()
+        return state
 
     def export_onnx(self, path: str | os.PathLike) -> str:
         """
@@ -381,28 +386,59 @@ class OfflineAlgorithm(BaseAlgorithm):
 
     # ---- training -------------------------------------------------------------------------------------------
 
-    def pretrain_critic(self, progress_bar: bool = False) -> None:
-        """Pretrain the embedded critic for ``critic_steps`` gradient steps (done once, by the first ``learn``)."""
+    def pretrain_critic(
+        self,
+        progress_bar: bool = False,
+        checkpoint: Callable[[OfflineAlgorithm], None] | None = None,
+        checkpoint_every: int = 0,
+    ) -> None:
+        """
+        Pretrain the embedded critic for ``critic_steps`` gradient steps (done once, by the first ``learn``).
+
+        A critic stopped part-way goes on where it stopped: a model whose ``pretrain_critic`` was interrupted
+        after its ``checkpoint`` saved it continues from that step, with the critic sampler's and torch's random
+        states of then, and ends with the critic an uninterrupted pretraining gives, bit for bit on CPU.
+
+        :param progress_bar: display a progress bar using tqdm and rich
+        :param checkpoint: called with the model every ``checkpoint_every`` steps (not after the last one), to
+            save it (``model.save``; the benchmark keeps only the critic's part)
+        :param checkpoint_every: steps between two calls of ``checkpoint`` (0: never)
+        """
         if getattr(self, "_logger", None) is None:
             self._logger = configure_logger(self.verbose, self.tensorboard_log, "critic")
         sampler = self._make_transition_sampler()
-        steps = range(self.critic_steps)
-        if progress_bar and self.critic_steps > 0:
+        # A loaded model that stopped part-way (or was saved before pretraining) continues its random streams.
+        resumed, self._pending_rng_state = self._pending_rng_state, None
+        if resumed is not None:
+            save_util.restore_torch_rng_state(resumed, self.device)
+            if resumed.get("critic_sampler") is not None:
+                sampler.set_rng_state(resumed["critic_sampler"])
+        first = 0 if self.critic_pretrained else self._critic_num_timesteps
+        steps = range(first, self.critic_steps)
+        if progress_bar and self.critic_steps > first:
             from tqdm.rich import tqdm
 
-            steps = tqdm(steps, desc="critic", total=self.critic_steps)
+            steps = tqdm(steps, desc="critic", total=self.critic_steps, initial=first)
         start = time.time()
         log_every = max(1, self.critic_steps // 20)
-        for step in steps:
-            logs = self._critic_update(sampler)
-            self._critic_num_timesteps += 1
-            if (step + 1) % log_every == 0 or step + 1 == self.critic_steps:
-                # The critics return tensors: only logged steps wait for the device.
-                for key, value in logs.items():
-                    self.logger.record(f"critic/{key}", float(value))
-                self.logger.record("critic/steps", self._critic_num_timesteps)
-                self.logger.record("critic/steps_per_second", (step + 1) / max(time.time() - start, 1e-9))
-                self.logger.dump(step=self._critic_num_timesteps)
+        self._critic_sampler = sampler
+        try:
+            for step in steps:
+                logs = self._critic_update(sampler)
+                self._critic_num_timesteps += 1
+                if (step + 1) % log_every == 0 or step + 1 == self.critic_steps:
+                    # The critics return tensors: only logged steps wait for the device.
+                    for key, value in logs.items():
+                        self.logger.record(f"critic/{key}", float(value))
+                    self.logger.record("critic/steps", self._critic_num_timesteps)
+                    rate = (step + 1 - first) / max(time.time() - start, 1e-9)
+                    self.logger.record("critic/steps_per_second", rate)
+                    self.logger.dump(step=self._critic_num_timesteps)
+                due = checkpoint_every > 0 and (step + 1) % checkpoint_every == 0 and step + 1 < self.critic_steps
+                if checkpoint is not None and due:
+                    checkpoint(self)
+        finally:
+            self._critic_sampler = None
         self.critic_pretrained = True
         self._segment_sampler = None
 
@@ -495,12 +531,13 @@ class OfflineAlgorithm(BaseAlgorithm):
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name or type(self).__name__, progress_bar
         )
-        # A loaded model continues from its saved random state, whatever ran since load.
+        # A loaded model continues from its saved random state, whatever ran since load (a model saved before or
+        # during its critic pretraining: from there, by pretrain_critic).
+        if not self.critic_pretrained:
+            self.pretrain_critic(progress_bar)
         resumed, self._pending_rng_state = self._pending_rng_state, None
         if resumed is not None:
             save_util.restore_torch_rng_state(resumed, self.device)
-        if not self.critic_pretrained:
-            self.pretrain_critic(progress_bar)
         if self._segment_sampler is None:
             self._segment_sampler = self._make_segment_sampler()
             if resumed is not None and resumed.get("segment_sampler") is not None:

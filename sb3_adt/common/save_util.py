@@ -8,7 +8,8 @@ A model zip is Stable-Baselines3's (``data``, one ``.pth`` per state dict, ``sys
 (:func:`model_info` shows them). SB3's part holds the policy with its critic, the optimizers of the transformer and
 of the critic, the counters ``num_timesteps``, ``_n_updates``, ``_critic_num_timesteps`` and ``critic_pretrained``,
 and the random state that training continues from (torch's generator, which drives dropout, and the segment
-sampler's: :func:`training_rng_state`).
+sampler's: :func:`training_rng_state`; and the critic sampler's, in a save made by ``pretrain_critic``'s
+``checkpoint`` while the critic pretrains, so that its pretraining goes on from that step).
 
 Exact resume: a model saved after N steps (by ``save``, or by a ``CheckpointCallback``), loaded with
 ``load(path, dataset=...)`` and trained on with ``learn(M, reset_num_timesteps=False)`` ends with the same weights,

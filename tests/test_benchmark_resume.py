@@ -139,6 +139,32 @@ def test_critic_diagnostics_see_a_trained_critic_follow_the_returns(smoke_root):
     assert after["rows"] == data.n_steps and after["mc_rows"] == data.n_steps - 30 * data.n_episodes
 
 
+def test_actor_fit_falls_as_the_actor_trains_and_is_the_plain_error_for_dt(smoke_root):
+    from sb3_adt import DT, VADT
+    from sb3_adt.benchmark.diagnostics import actor_fit
+    from sb3_adt.benchmark.suites import load_offline_data
+
+    data, _, _ = load_offline_data(SUITES["smoke"].datasets["pendulum"])
+    arch = dict(d_model=16, n_layers=1)
+    vadt = VADT(dataset=data, critic_steps=200, critic_batch_size=64, context_len=5, batch_size=32, seed=0,
+                policy_kwargs=arch).learn(1)  # fmt: skip
+    with pytest.raises(ValueError, match="after learn"):
+        actor_fit(VADT(dataset=data, policy_kwargs=arch))
+    state = vadt._segment_sampler.get_rng_state()
+    early = actor_fit(vadt, n_batches=20)
+    assert vadt._segment_sampler.get_rng_state() == state  # the training draws are not advanced
+    assert actor_fit(vadt, n_batches=20) == early  # the same draws every time
+    vadt.learn(1000, reset_num_timesteps=False)
+    late = actor_fit(vadt, n_batches=20)
+    # Pendulum's mixed actions leave much error no policy removes; 1000 steps still take off more than 15%.
+    assert late["weighted_mse"] < 0.85 * early["weighted_mse"] and late["mse"] < 0.85 * early["mse"]
+    # V-ADT weighs the steps: its weighted error is not its plain error. DT weighs every step 1.
+    assert late["weighted_mse"] != pytest.approx(late["mse"])
+    dt = DT(dataset=data, context_len=5, batch_size=32, seed=0, policy_kwargs=arch).learn(20)
+    fit = actor_fit(dt, n_batches=20)
+    assert fit["weighted_mse"] == pytest.approx(fit["mse"]) == pytest.approx(fit["top_decile_mse"])
+
+
 def test_d3rlpy_peers_train_on_the_same_rows(smoke_root):
     d3rlpy = pytest.importorskip("d3rlpy")
     from sb3_adt.benchmark.peers import mdp_dataset

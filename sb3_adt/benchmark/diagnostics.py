@@ -4,11 +4,13 @@ returns, the advantages Q - V, the AWR weights' effective sample share and the p
 
 When an expected ordering of the benchmark does not hold, these numbers tell a critic that did not learn (V far
 from the returns), weights that carry no signal (an ESS near 1: behavior cloning) or a few rows (an ESS near 0),
-and a prompt too small to steer the transformer apart.
+and a prompt too small to steer the transformer apart. :func:`actor_fit` says how closely the trained actor fits
+its own loss on the data: an actor that fits it and still scores low fails off the data, not in training.
 """
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import numpy as np
@@ -95,3 +97,40 @@ def critic_diagnostics(model: Any) -> dict[str, Any]:
         out["prompt"] = {"scale": float(scale), **_quantiles(prompt)}
     out["value"] = _quantiles(v)
     return out
+
+
+def actor_fit(model: Any, n_batches: int = 100, batch_size: int = 64, seed: int = 0) -> dict[str, float]:
+    """
+    The trained low-level policy's squared action error on dataset segments drawn as in training (its context,
+    prompts and loss weights), with dropout off, on the same draws for every model of a dataset and seed.
+
+    - ``weighted_mse``: weighted by the loss weights, divided by their sum: the AWR loss per unit of weight, the
+      plain error for DT.
+    - ``mse``: unweighted, over every real step.
+    - ``top_decile_mse``: on the steps whose weight is in the top tenth of the dataset's (the actions AWR imitates
+      most).
+
+    :param model: a model after ``learn`` (it holds its segment sampler)
+    :param n_batches: batches of segments
+    :param batch_size: segments per batch
+    :param seed: seed of the draws (the model's own sampler is not advanced)
+    :return: the three errors
+    """
+    if getattr(model, "_segment_sampler", None) is None:
+        raise ValueError("actor_fit needs a model after learn(): it measures the fit on the segments it trained on")
+    sampler = copy.copy(model._segment_sampler)
+    sampler.rng = np.random.default_rng(seed)
+    threshold = float(th.quantile(sampler.weights.float().cpu(), 0.9))
+    policy = model.policy
+    policy.set_training_mode(False)
+    sums = np.zeros(6)  # weighted error, weight, error, steps, top-decile error, top-decile steps
+    with th.no_grad():
+        for _ in range(n_batches):
+            batch = sampler.sample(batch_size)
+            pred = policy.transformer(batch.prompts, batch.states, batch.actions, batch.timesteps)
+            error = (pred.float() - batch.actions).pow(2).mean(-1) * batch.masks
+            top = (batch.weights >= threshold).float() * batch.masks
+            sums += [float(v) for v in ((error * batch.weights).sum(), (batch.weights * batch.masks).sum(),
+                                        error.sum(), batch.masks.sum(), (error * top).sum(), top.sum())]  # fmt: skip
+    return {"weighted_mse": float(sums[0] / max(sums[1], 1e-12)), "mse": float(sums[2] / max(sums[3], 1.0)),
+            "top_decile_mse": float(sums[4] / max(sums[5], 1.0))}  # fmt: skip

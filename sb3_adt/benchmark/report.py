@@ -169,7 +169,8 @@ def diagnostics_table(results: list[Any]) -> str:
     """
     Per (dataset, algorithm) with an IQL critic, means over seeds: V against the Monte Carlo returns (correlation,
     mean gap), the advantage's spread scaled by beta, the AWR weights' effective sample share and clipped share,
-    and the value prompt's spread.
+    the value prompt's spread, and the actor's weighted squared error on its own training segments
+    (:func:`~sb3_adt.benchmark.diagnostics.actor_fit`).
     """
     rows: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in results:
@@ -177,8 +178,8 @@ def diagnostics_table(results: list[Any]) -> str:
             rows[(r.dataset, r.algorithm)].append(r.diagnostics)
     lines = [
         "| dataset | algorithm | corr(V, MC) | mean V - MC | std(beta A) | weights' ESS | clipped "
-        "| prompt mean ± std |",
-        "|---|---|---|---|---|---|---|---|",
+        "| prompt mean ± std | actor's weighted MSE |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
 
     def mean(items: list[dict[str, Any]], *path: str) -> float:
@@ -194,10 +195,13 @@ def diagnostics_table(results: list[Any]) -> str:
         prompt = "-"
         if any("prompt" in d for d in items):
             prompt = f"{mean(items, 'prompt', 'mean'):.3f} ± {mean(items, 'prompt', 'std'):.3f}"
+        fitted = mean(items, "actor_fit", "weighted_mse")
+        fit = "-" if np.isnan(fitted) else f"{fitted:.3f}"
         lines.append(
             f"| {dataset} | {algorithm} | {mean(items, 'v_vs_mc', 'corr'):.2f} | "
             f"{mean(items, 'v_vs_mc', 'v_minus_mc_mean'):.2f} | {mean(items, 'beta_advantage_std'):.2f} | "
-            f"{mean(items, 'weights', 'ess'):.3f} | {mean(items, 'weights', 'clipped_frac'):.4f} | {prompt} |"
+            f"{mean(items, 'weights', 'ess'):.3f} | {mean(items, 'weights', 'clipped_frac'):.4f} | {prompt} | "
+            f"{fit} |"
         )
     return "\n".join(lines) + "\n"
 

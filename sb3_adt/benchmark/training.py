@@ -237,7 +237,7 @@ def train_and_evaluate(
     from stable_baselines3.common.monitor import Monitor
 
     import sb3_adt.datasets  # noqa: F401  (registers sb3_adt/Stitch-v0 in this process)
-    from sb3_adt.benchmark.diagnostics import critic_diagnostics
+    from sb3_adt.benchmark.diagnostics import actor_fit, critic_diagnostics
     from sb3_adt.common.evaluation import RewardFeedingEvalCallback, evaluate_policy
 
     th.set_num_threads(threads)
@@ -336,6 +336,8 @@ def train_and_evaluate(
             from sb3_adt.common.losses import effective_sample_share
 
             result.diagnostics["train_weights_ess"] = effective_sample_share(sampler.weights)
+        if sampler is not None:
+            result.diagnostics["actor_fit"] = actor_fit(model, seed=seed)
         model.env.close()
         # The trained model, for pictures and further evaluation (sb3_adt.plots, evaluate_policy on a load).
         model.save(Path(out_dir) / "model.zip")

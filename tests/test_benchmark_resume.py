@@ -137,6 +137,11 @@ def test_critic_diagnostics_see_a_trained_critic_follow_the_returns(smoke_root):
     assert after["v_vs_mc"]["corr"] > 0.8 > abs(before["v_vs_mc"]["corr"])
     assert 0.0 < after["weights"]["ess"] <= 1.0 and after["prompt"]["scale"] == 0.1
     assert after["rows"] == data.n_steps and after["mc_rows"] == data.n_steps - 30 * data.n_episodes
+    # No prompt column for a model that feeds none.
+    from sb3_adt import IQL
+
+    assert "prompt" not in critic_diagnostics(IQL(dataset=data, policy_kwargs=dict(net_arch=[16])))
+    assert "prompt" not in critic_diagnostics(VADT(dataset=data, prompt="none", policy_kwargs=dict(d_model=16)))
 
 
 def test_actor_fit_falls_as_the_actor_trains_and_is_the_plain_error_for_dt(smoke_root):

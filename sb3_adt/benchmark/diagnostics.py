@@ -92,7 +92,8 @@ def critic_diagnostics(model: Any) -> dict[str, Any]:
     out["beta_advantage_std"] = float(beta * adv.std().item())
     out["weights"] = {"ess": effective_sample_share(weights), "clipped_frac": float((weights >= clip).float().mean())}
     scale = getattr(model, "value_prompt_scale", None)
-    if scale is not None:
+    # IQL and the no-prompt ablation keep the attribute but feed no prompt.
+    if scale is not None and getattr(policy, "prompt", "value") == "value":
         prompt = v * scale
         out["prompt"] = {"scale": float(scale), **_quantiles(prompt)}
     out["value"] = _quantiles(v)

@@ -268,7 +268,8 @@ _CPU = Suite(
     transformer={"d_model": 128, "n_layers": 3, "n_heads": 1, "dropout": 0.1},
     mlp={"net_arch": [256, 256]},
     seeds=3,
-    description="about 5 hours on 2 cores over several sittings (resumable), 3 seeds: the paper's architecture "
+    description="about 35 hours of run time, some 17 hours on 2 cores, over several sittings (resumable, "
+    "down to the last evaluation or critic save), 3 seeds: the paper's architecture "
     "at a CPU budget on MuJoCo medium-replay / medium-expert, PointMaze and the stitch task, with d3rlpy's "
     "IQL and DT on the same data",
 )

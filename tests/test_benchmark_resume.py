@@ -223,3 +223,5 @@ def test_the_probes_suite_is_the_cpu_budget_with_a_longer_critic_and_its_probes_
     base = build_kwargs(probes, "vadt", dataset, 0)
     for algorithm, changed in [("vadt-context1", {"context_len": 1}), ("vadt-qprompt", {"train_prompt": "q"})]:
         assert build_kwargs(probes, algorithm, dataset, 0) == {**base, **changed}
+    notime = build_kwargs(probes, "vadt-notime", dataset, 0)
+    assert notime == {**base, "policy_kwargs": {**base["policy_kwargs"], "timestep_embedding": False}}

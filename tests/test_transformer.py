@@ -67,3 +67,39 @@ def test_context_actions_off_means_the_past_actions_are_not_seen(context_actions
     th.testing.assert_close(a[:, 0], b[:, 0])
     assert th.equal(a, b) is not context_actions and th.equal(c, d) is not context_actions
     th.testing.assert_close(c, a[:, 5])
+
+
+@pytest.mark.parametrize("timestep_embedding", [True, False])
+def test_timestep_embedding_off_means_the_clock_is_not_seen(timestep_embedding, tmp_path):
+    th.manual_seed(0)
+    model = CausalTransformer(state_dim=3, prompt_dim=1, action_dim=2, d_model=16, n_layers=2, context_len=6,
+                              timestep_embedding=timestep_embedding).eval()  # fmt: skip
+    prompts, states, actions = th.randn(4, 6, 1), th.randn(4, 6, 3), th.rand(4, 6, 2) * 2 - 1
+    early, late = th.arange(6).repeat(4, 1), th.arange(300, 306).repeat(4, 1)
+    with th.no_grad():
+        a, b = model(prompts, states, actions, early), model(prompts, states, actions, late)
+        positions = np.full(4, 5)
+        c = model.predict_last(prompts, states, actions, late, positions)
+    assert th.equal(a, b) is not timestep_embedding
+    th.testing.assert_close(c, b[:, 5])
+    assert any("embed_timestep" in name for name, _ in model.named_parameters()) is timestep_embedding
+
+
+def test_a_model_without_timestep_embedding_saves_loads_and_exports_as_one(tmp_path, pendulum_dataset):
+    from sb3_adt import VADT
+
+    model = VADT(dataset=pendulum_dataset, critic_steps=20, context_len=4, batch_size=8, seed=0,
+                 policy_kwargs=dict(d_model=16, n_layers=1, timestep_embedding=False)).learn(5)  # fmt: skip
+    model.save(tmp_path / "m.zip")
+    loaded = VADT.load(tmp_path / "m.zip")
+    assert loaded.policy.transformer.embed_timestep is None
+    obs = np.zeros((1, 3), dtype=np.float32)
+    a, _ = model.predict(obs, episode_start=np.ones(1, dtype=bool), deterministic=True)
+    b, _ = loaded.predict(obs, episode_start=np.ones(1, dtype=bool), deterministic=True)
+    np.testing.assert_array_equal(a, b)
+    pytest.importorskip("onnxruntime")
+    from sb3_adt.onnx import OnnxPolicy
+
+    onnx = OnnxPolicy(loaded.export_onnx(tmp_path / "m.onnx"))
+    c, _ = onnx.predict(obs, episode_start=np.ones(1, dtype=bool), deterministic=True)
+    np.testing.assert_allclose(c, b, atol=1e-5)

@@ -54,6 +54,9 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     "vadt-context1": AlgorithmSpec(
         "sb3_adt.vadt:VADT", kwargs={"context_len": 1}, description="probe: no history (context 1)"
     ),
+    "vadt-notime": AlgorithmSpec(
+        "sb3_adt.vadt:VADT", policy_kwargs={"timestep_embedding": False}, description="probe: no timestep embedding"
+    ),
     "vadt-qprompt": AlgorithmSpec(
         "sb3_adt.vadt:VADT", kwargs={"train_prompt": "q"}, description="probe: trained on the prompt Q(s, a)"
     ),
@@ -306,10 +309,11 @@ SUITES: dict[str, Suite] = {
     "probes": replace(
         _CPU,
         datasets={"hopper-medium-replay": _cpu_mujoco("hopper", "medium-replay")},
-        algorithms=("vadt", "vadt-context1", "vadt-noprompt", "iql"),
+        algorithms=("vadt", "vadt-context1", "vadt-noprompt", "vadt-notime", "iql"),
         critic_steps=60_000,
-        description="about 1 hour on 2 cores: the cpu suite's hopper medium-replay with a 60k-step critic, for "
-        "what a longer-trained critic changes for IQL and for V-ADT with and without its history and prompt",
+        description="about 1.5 hours on 2 cores: the cpu suite's hopper medium-replay with a 60k-step critic, for "
+        "what a longer-trained critic changes for IQL and for V-ADT with and without its history, prompt and "
+        "timestep embedding",
     ),
     "paper": Suite(
         datasets={

@@ -138,6 +138,8 @@ class HierarchicalTransformerPolicy(BasePolicy):
         :class:`~sb3_adt.common.transformer.CausalTransformer`)
     :param embedding_norm: LayerNorm on the token embeddings (see
         :class:`~sb3_adt.common.transformer.CausalTransformer`)
+    :param timestep_embedding: whether the tokens add a learned timestep embedding (see
+        :class:`~sb3_adt.common.transformer.CausalTransformer`)
     """
 
     #: Run ``predict``'s full-window steps as a traced graph (same actions, faster); False: always eager.
@@ -161,6 +163,7 @@ class HierarchicalTransformerPolicy(BasePolicy):
         state_keys: tuple[str, ...] | list[str] | None = None,
         embedding_norm: bool = True,
         context_actions: bool = True,
+        timestep_embedding: bool = True,
     ) -> None:
         check_range("weight_decay", weight_decay, 0.0)
         super().__init__(observation_space, action_space, squash_output=True)
@@ -185,12 +188,13 @@ class HierarchicalTransformerPolicy(BasePolicy):
             tokens_per_step=tokens_per_step,
             embedding_norm=embedding_norm,
             context_actions=context_actions,
+            timestep_embedding=timestep_embedding,
         )
         self._arch: dict[str, Any] = dict(
             d_model=d_model, n_layers=n_layers, n_heads=n_heads, context_len=context_len, max_timestep=max_timestep,
             dropout=dropout, tokens_per_step=tokens_per_step, weight_decay=weight_decay, critic_kwargs=critic_kwargs,
             state_keys=self.state_keys, embedding_norm=embedding_norm, optimizer_class=optimizer_class,
-            context_actions=context_actions,
+            context_actions=context_actions, timestep_embedding=timestep_embedding,
         )  # fmt: skip
         self.optimizer = make_optimizer(
             optimizer_class, self.transformer.parameters(), lr=lr_schedule(1), weight_decay=weight_decay

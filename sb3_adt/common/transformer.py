@@ -99,6 +99,9 @@ class CausalTransformer(nn.Module):
         embeds zeros (and the timestep) in their place, so that the context holds prompts and states only: in
         training the past actions are the data's (noisy) actions, at prediction the policy's own, and a model
         that leans on them copies its own past (measured on G-ADT, see its ``context_len``)
+    :param timestep_embedding: whether each token adds the learned embedding of its episode timestep. False leaves
+        the tokens without time (causal attention still orders them): on data whose timesteps tell its behaviour
+        policies apart (a replay buffer's early, short episodes), the embedding lets the policy act by the clock
     """
 
     def __init__(
@@ -115,6 +118,7 @@ class CausalTransformer(nn.Module):
         tokens_per_step: int = 2,
         embedding_norm: bool = True,
         context_actions: bool = True,
+        timestep_embedding: bool = True,
     ) -> None:
         super().__init__()
         check_int("state_dim", state_dim, 1)
@@ -144,7 +148,7 @@ class CausalTransformer(nn.Module):
             self.embed_prompt = nn.Linear(prompt_dim, d_model)
             self.embed_state = nn.Linear(state_dim, d_model)
         self.embed_action = nn.Linear(action_dim, d_model)
-        self.embed_timestep = nn.Embedding(max_timestep, d_model)
+        self.embed_timestep = nn.Embedding(max_timestep, d_model) if timestep_embedding else None
         self.embed_ln = nn.LayerNorm(d_model) if embedding_norm else nn.Identity()
         self.drop = nn.Dropout(dropout)
         self.blocks = nn.Sequential(*[Block(d_model, n_heads, dropout) for _ in range(n_layers)])
@@ -166,7 +170,10 @@ class CausalTransformer(nn.Module):
         :return: (B, T * tokens_per_step, d)
         """
         b, t = states.shape[:2]
-        time = self.embed_timestep(timesteps.clamp(0, self.max_timestep - 1))
+        if self.embed_timestep is None:
+            time = th.zeros((), dtype=states.dtype, device=states.device)
+        else:
+            time = self.embed_timestep(timesteps.clamp(0, self.max_timestep - 1))
         if self.tokens_per_step == 2:
             tokens = [self.embed_state(th.cat([prompts, states], dim=-1)) + time]
         else:

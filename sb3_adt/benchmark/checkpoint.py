@@ -87,6 +87,16 @@ def restore_eval_callback(callback: EvalCallback, state: dict[str, Any]) -> None
     callback.n_calls = int(state["num_timesteps"])
 
 
+def _write_state(directory: Path, state: dict[str, Any], models: str) -> None:
+    # The state names its model file, written before it: a stop between the two leaves the previous pair whole.
+    tmp = directory / f"{STATE_FILE}.tmp"
+    tmp.write_text(json.dumps(state, default=str))
+    os.replace(tmp, directory / STATE_FILE)
+    for old in directory.glob(models):
+        if old.name != state["model"]:
+            old.unlink(missing_ok=True)
+
+
 def remove_checkpoint(run_dir: str | os.PathLike) -> None:
     """Delete a run's checkpoint (once its result is complete)."""
     shutil.rmtree(Path(run_dir) / CHECKPOINT_DIR, ignore_errors=True)
@@ -147,12 +157,7 @@ class RunCheckpoint(BaseCallback):
             "last_mean_reward": float(callback.last_mean_reward),
             "env_rng": env_rng_states(self.eval_env),
         }
-        tmp = self.directory / f"{STATE_FILE}.tmp"
-        tmp.write_text(json.dumps(state, default=str))
-        os.replace(tmp, self.directory / STATE_FILE)
-        for old in self.directory.glob("model_*.zip"):
-            if old.name != name:
-                old.unlink(missing_ok=True)
+        _write_state(self.directory, state, "model_*.zip")
 
 
 class PeerCheckpoint:
@@ -213,9 +218,4 @@ class PeerCheckpoint:
             "returns": [[float(r) for r in rs] for rs in returns], "resumed_at": self.resumed_at,
             "env_rng": env_rng_states(self.eval_env),
         }  # fmt: skip
-        tmp = self.directory / f"{STATE_FILE}.tmp"
-        tmp.write_text(json.dumps(state, default=str))
-        os.replace(tmp, self.directory / STATE_FILE)
-        for old in self.directory.glob("algo_*.pkl"):
-            if old.name != name:
-                old.unlink(missing_ok=True)
+        _write_state(self.directory, state, "algo_*.pkl")

@@ -264,6 +264,10 @@ def plot_learning_curves(
     cols = min(3, max(1, len(datasets)))
     rows = math.ceil(max(1, len(datasets)) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.6 * rows), squeeze=False)
+    # One color per algorithm across the panels, so that a curve is found by its color in every panel.
+    palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    names = sorted({r["algorithm"] for r in runs}, key=algorithm_order)
+    colors = {name: palette[i % len(palette)] for i, name in enumerate(names)}
     for ax, dataset in zip(axes.flat, datasets, strict=False):
         done = [r for r in runs if r["dataset"] == dataset and not r.get("error") and r.get("steps")]
         use_norm = all(r.get("normalized") for r in done)
@@ -274,7 +278,8 @@ def plot_learning_curves(
             steps = np.asarray(curves[0][0][:length])
             values = np.asarray([c[1][:length] for c in curves], dtype=np.float64)
             mean, std = values.mean(0), values.std(0)
-            (line,) = ax.plot(steps, mean, marker="o", markersize=3, label=f"{algorithm} ({len(curves)})")
+            (line,) = ax.plot(steps, mean, marker="o", markersize=3, color=colors[algorithm],
+                              label=f"{algorithm} ({len(curves)})")  # fmt: skip
             ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
         ax.set_title(dataset)
         ax.set_xlabel("gradient steps")

@@ -117,3 +117,16 @@ def test_plot_learning_curves_reads_a_benchmark_folder(tmp_path):
     assert _png_shape(tmp_path / "curves.png") == (round(3.6 * 40), round(5 * 40))
     labels = [line.get_label() for line in fig.axes[0].get_lines()]
     assert labels == ["vadt (2)", "dt (2)"]
+
+
+def test_an_algorithm_keeps_its_color_in_every_panel(tmp_path):
+    # pointmaze has G-ADT where hopper has DT: by plotting order they would share a color.
+    runs = [
+        {"algorithm": a, "dataset": d, "seed": 0, "steps": [10, 20], "normalized": [1.0, 2.0],
+         "mean_returns": [0.0, 1.0], "error": None}
+        for d, algorithms in (("hopper", ("vadt", "dt")), ("pointmaze", ("vadt", "gadt", "dt"))) for a in algorithms
+    ]  # fmt: skip
+    fig = plot_learning_curves(runs, path=tmp_path / "curves.png", dpi=40)
+    colors = [{line.get_label().split()[0]: line.get_color() for line in ax.get_lines()} for ax in fig.axes[:2]]
+    assert colors[0]["dt"] == colors[1]["dt"] and colors[0]["vadt"] == colors[1]["vadt"]
+    assert len(set(colors[1].values())) == 3

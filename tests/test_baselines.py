@@ -110,3 +110,17 @@ def test_hiql_trains_predicts_and_reloads(goal_dataset, tmp_path):
     np.testing.assert_allclose(loaded.predict(obs)[0], action, atol=1e-6)
     mean, _ = evaluate_policy(model, Monitor(env), n_eval_episodes=1)
     assert np.isfinite(mean)
+
+
+@pytest.mark.parametrize("algorithm", ["iql", "vadt"])
+def test_the_default_policy_trains_on_a_goal_dataset_with_its_env(goal_dataset, algorithm):
+    # IQL's default "MlpPolicy" is the same class as its "MultiInputPolicy"; SB3's check for a dict observation
+    # space with "MlpPolicy" (a different class in SB3) must not refuse it when the env is given.
+    env = Monitor(gym.make("PointMaze_UMaze-v3", continuing_task=True, max_episode_steps=10))
+    cls, kwargs = (IQL, dict(policy_kwargs=dict(net_arch=[32]))) if algorithm == "iql" else (VADT, {})
+    if algorithm == "vadt":
+        kwargs = dict(context_len=4, policy_kwargs=dict(d_model=16, n_layers=1))
+    model = cls(dataset="test/pointmaze-random-v0", env=env, batch_size=16, critic_steps=10, critic_batch_size=32,
+                seed=0, **kwargs).learn(5)  # fmt: skip
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=1)
+    assert np.isfinite(mean)

@@ -121,7 +121,10 @@ class OfflineAlgorithm(BaseAlgorithm):
         check_keywords("policy_kwargs", policy_kwargs or {}, policy_class)
         data = load_checked_data(dataset, download, context_len)
         super().__init__(
-            policy=policy,
+            # The class, not its name: every alias of an algorithm here (IQL's "MlpPolicy" and "MultiInputPolicy")
+            # is one class that takes Box and goal dict observations, so SB3's check that refuses "MlpPolicy" on a
+            # dict observation space would refuse a working model.
+            policy=policy_class,
             env=env,
             learning_rate=learning_rate,
             policy_kwargs=policy_kwargs,

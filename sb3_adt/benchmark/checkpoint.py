@@ -192,6 +192,7 @@ class PeerCheckpoint:
         state = load_checkpoint(self.run_dir, self.key)
         if state is None:
             return None
+        # Unpickling runs code: this reads only the file this run wrote in its own folder, named by its state.
         with open(state["model_path"], "rb") as f:
             algo, rng = cloudpickle.load(f)
         np.random.set_state(rng["numpy"])

@@ -139,22 +139,16 @@ def pretrain_or_load_critic(model: Any, cache_dir: str | os.PathLike, dataset_id
     return False
 
 
-def _optimizer(model: Any, name: str) -> Any:
-    target = model
-    for part in name.split("."):
-        target = getattr(target, part)
-    return target
-
-
 def _save_partial_critic(model: Any, path: Path, keys: list[str]) -> None:
     # The critic's weights (targets and high-level policy included), its optimizers, its step and its random
     # state: what pretrain_critic needs to go on exactly.
     import torch as th
+    from stable_baselines3.common.save_util import recursive_getattr
 
     own = model.policy.state_dict()
     state = {
         "policy": {k: own[k].detach().clone() for k in keys},
-        "optimizers": {name: _optimizer(model, name).state_dict() for name in model._critic_optimizer_names()},
+        "optimizers": {name: recursive_getattr(model, name).state_dict() for name in model._critic_optimizer_names()},
         "steps": int(model._critic_num_timesteps),
         "rng": model._get_rng_state(),
     }
@@ -164,11 +158,12 @@ def _save_partial_critic(model: Any, path: Path, keys: list[str]) -> None:
 
 def _load_partial_critic(model: Any, path: Path) -> None:
     import torch as th
+    from stable_baselines3.common.save_util import recursive_getattr
 
     state = th.load(path, map_location=model.device, weights_only=True)
     model.policy.load_state_dict(state["policy"], strict=False)
     for name, optimizer_state in state["optimizers"].items():
-        _optimizer(model, name).load_state_dict(optimizer_state)
+        recursive_getattr(model, name).load_state_dict(optimizer_state)
     model._critic_num_timesteps = state["steps"]
     model._pending_rng_state = state["rng"]
 
@@ -237,6 +232,7 @@ def train_and_evaluate(
     from stable_baselines3.common.monitor import Monitor
 
     import sb3_adt.datasets  # noqa: F401  (registers sb3_adt/Stitch-v0 in this process)
+    from sb3_adt.benchmark import checkpoint
     from sb3_adt.benchmark.diagnostics import actor_fit, critic_diagnostics
     from sb3_adt.common.evaluation import RewardFeedingEvalCallback, evaluate_policy
 
@@ -270,8 +266,6 @@ def train_and_evaluate(
             "n_evaluations": max(1, suite.steps // freq),
         }  # fmt: skip
         settings = {**dataset.settings(algorithm.split("-", 1)[1]), **({"reward_scale": scale} if scale else {})}
-        from sb3_adt.benchmark import checkpoint
-
         key = {"algorithm": algorithm, "dataset_id": dataset.dataset_id, "seed": seed, "budget": budget,
                "settings": settings, "n_eval_episodes": n_eval_episodes}  # fmt: skip
         peer_saver = checkpoint.PeerCheckpoint(
@@ -283,8 +277,6 @@ def train_and_evaluate(
         checkpoint.remove_checkpoint(out_dir)
         result.steps, result.mean_returns = steps, [float(np.mean(r)) for r in returns]
     else:
-        from sb3_adt.benchmark import checkpoint
-
         cls = import_object(spec.path)
         key = {"algorithm": algorithm, "dataset_id": dataset.dataset_id, "seed": seed, "steps": suite.steps,
                "eval_freq": freq, "n_eval_episodes": n_eval_episodes, "kwargs": kwargs}  # fmt: skip

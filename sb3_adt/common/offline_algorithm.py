@@ -410,8 +410,11 @@ class OfflineAlgorithm(BaseAlgorithm):
         if getattr(self, "_logger", None) is None:
             self._logger = configure_logger(self.verbose, self.tensorboard_log, "critic")
         sampler = self._make_transition_sampler()
-        # A loaded model that stopped part-way (or was saved before pretraining) continues its random streams.
-        resumed, self._pending_rng_state = self._pending_rng_state, None
+        # A loaded model that stopped part-way (or was saved before pretraining) continues its random streams; a
+        # pretrained one keeps its saved state for the next learn.
+        resumed = None
+        if not self.critic_pretrained:
+            resumed, self._pending_rng_state = self._pending_rng_state, None
         if resumed is not None:
             save_util.restore_torch_rng_state(resumed, self.device)
             if resumed.get("critic_sampler") is not None:

@@ -49,6 +49,38 @@ def test_a_rerun_skips_finished_runs_and_retries_failed_ones_on_request(smoke_ro
     assert vadt_file.stat().st_mtime_ns != stamp
 
 
+def test_a_grid_kept_from_other_data_is_refused_and_left_as_it_was(smoke_root, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)
+    out = smoke_root / "out"
+    (first,) = run_benchmark("smoke", ["iql"], ["stitch"], seeds=1, out=out, progress=False)
+    assert len(first.dataset_fingerprint) == 16
+    # The kept result came from another dataset (e.g. a recipe changed since the sitting that trained it); the
+    # missing seed must not run beside it on the new data.
+    kept = run_dir(out, "iql", "stitch", 0) / "result.json"
+    other = json.loads(kept.read_text()) | {"dataset_fingerprint": "0" * 16}
+    kept.write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="other data than the dataset made now.*iql/stitch/seed_0.*new --out"):
+        run_benchmark("smoke", ["iql"], ["stitch"], seeds=2, out=out, progress=False)
+    assert json.loads(kept.read_text()) == other
+    assert not run_dir(out, "iql", "stitch", 1).exists()
+
+
+def test_the_data_fingerprint_is_the_same_for_the_same_recipe_and_changes_with_the_data(tmp_path, monkeypatch):
+    from sb3_adt.benchmark.suites import load_offline_data
+
+    spec = SUITES["smoke"].datasets["stitch"]
+    prints = []
+    for root in ("a", "b"):  # made twice, in two Minari storages, as two sittings on fresh machines do
+        monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / root))
+        data = load_offline_data(spec)[0]
+        prints.append(data.fingerprint())
+    assert prints[0] == prints[1]
+    data.rewards[7] += 1.0
+    assert data.fingerprint() != prints[0]
+
+
 def test_iql_takes_the_critic_that_vadt_trained_on_the_same_data_and_seed(smoke_root, monkeypatch):
     import sys
 

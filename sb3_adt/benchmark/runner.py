@@ -175,6 +175,7 @@ def run_benchmark(
         if progress:
             print(f"[benchmark] dataset {name}: {suite.datasets[name].dataset_id}", flush=True)
         loaded[name] = load_offline_data(suite.datasets[name])
+    _check_same_data(on_disk.values(), {name: value[0].fingerprint() for name, value in loaded.items()}, out)
 
     critic_dir = str((out / "critics").resolve())
     if jobs and ray is not None and not ray.is_initialized():
@@ -245,6 +246,25 @@ def run_benchmark(
     if progress:
         print((out / "table.md").read_text(), flush=True)
     return all_results
+
+
+def _check_same_data(results: Any, fingerprints: dict[str, str], out: Path) -> None:
+    """
+    Refuse to continue a grid whose kept results were trained on other data than the dataset made now (another
+    recipe, another library version): the table would mix the two silently. Results written before runs carried a
+    fingerprint are taken as they are.
+    """
+    other = sorted(
+        f"{r.algorithm}/{r.dataset}/seed_{r.seed}"
+        for r in results
+        if r.dataset in fingerprints and r.dataset_fingerprint and r.dataset_fingerprint != fingerprints[r.dataset]
+    )
+    if other:
+        raise ValueError(
+            f"{len(other)} result(s) under {out} were trained on other data than the dataset made now "
+            f"({', '.join(other[:5])}{', ...' if len(other) > 5 else ''}): its recipe or a library changed. Give "
+            "this grid a new --out folder, or move those runs away; nothing was run or overwritten."
+        )
 
 
 # Within a dataset: the critics' owners first, the critics' other users last, so that those find the critic trained.

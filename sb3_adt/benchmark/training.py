@@ -49,6 +49,7 @@ class RunResult:
     log_dir: str = ""
     error: str | None = None
     resumed_at: list[int] = field(default_factory=list)
+    dataset_fingerprint: str = ""
 
 
 def build_kwargs(suite: Suite, algorithm: str, dataset: DatasetSpec, seed: int) -> dict[str, Any]:
@@ -239,7 +240,8 @@ def train_and_evaluate(
     th.set_num_threads(threads)
     dataset = suite.datasets[dataset_name]
     spec = ALGORITHMS[algorithm]
-    result = RunResult(algorithm, dataset_name, dataset.dataset_id, seed, log_dir=out_dir)
+    result = RunResult(algorithm, dataset_name, dataset.dataset_id, seed, log_dir=out_dir,
+                       dataset_fingerprint=data.fingerprint())  # fmt: skip
     start = time.time()
     os.makedirs(out_dir, exist_ok=True)
     n_eval_episodes = dataset.n_eval_episodes or suite.n_eval_episodes

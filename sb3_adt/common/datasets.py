@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import warnings
 from collections.abc import Iterator
@@ -184,6 +185,20 @@ class OfflineData:
     def step_episode(self) -> np.ndarray:
         """Episode index (0..n_episodes-1) of every row."""
         return np.repeat(np.arange(self.n_episodes), self.episode_lengths)
+
+    def fingerprint(self) -> str:
+        """
+        A short hash of the data itself (states, actions, rewards, episode ends and lengths): equal for the same
+        dataset made again by the same recipe, so that results kept from another sitting or machine can be checked
+        to come from the same data.
+        """
+        digest = hashlib.sha256()
+        for array in (self.states, self.actions, self.rewards, self.terminations, self.truncations,
+                      self.episode_lengths):  # fmt: skip
+            array = np.ascontiguousarray(array)
+            digest.update(f"{array.dtype}{array.shape}".encode())
+            digest.update(array.tobytes())
+        return digest.hexdigest()[:16]
 
     def state_arrays(
         self, state_keys: tuple[str, ...] | None = None, rows: np.ndarray | slice = slice(None)

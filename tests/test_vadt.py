@@ -203,7 +203,9 @@ def test_degenerate_awr_weights_are_logged_and_warned(pendulum_dataset, tmp_path
     from stable_baselines3.common.logger import configure
 
     kwargs = dict(SMALL, critic_steps=300, reward_scale=1.0)
-    model = VADT(dataset=pendulum_dataset, beta=50.0, weight_clip=1e8, **kwargs)
+    # beta 100 puts the share about ten times below the warning's 1% (0.1%), so that the float differences between
+    # CPUs cannot lift it over (beta 50 gave 1.3% on one machine, below 1% on others).
+    model = VADT(dataset=pendulum_dataset, beta=100.0, weight_clip=1e8, **kwargs)
     model.set_logger(configure(str(tmp_path), ["csv"]))
     with pytest.warns(UserWarning, match=r"effective sample size is .*% .*Lower `beta`"):
         model.learn(1, log_interval=None)

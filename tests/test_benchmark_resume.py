@@ -101,6 +101,16 @@ def test_iql_takes_the_critic_that_vadt_trained_on_the_same_data_and_seed(smoke_
     assert critic_key(a, "d", 0) == critic_key(b, "d", 0) != critic_key(c, "d", 0) != critic_key(a, "d", 1)
 
 
+def test_a_cached_critic_is_not_reused_on_other_data_under_the_same_id(smoke_root):
+    from sb3_adt import VADT
+    from sb3_adt.benchmark.suites import load_offline_data
+
+    data, _, _ = load_offline_data(SUITES["smoke"].datasets["stitch"])
+    before = critic_key(VADT(dataset=data), data.dataset_id, 0)
+    data.rewards[7] += 1.0  # the dataset made again, e.g. under a newer MuJoCo, keeps its id
+    assert critic_key(VADT(dataset=data), data.dataset_id, 0) != before
+
+
 def test_the_report_marks_missing_runs_and_rebuilds_from_disk(smoke_root, monkeypatch):
     import sys
 

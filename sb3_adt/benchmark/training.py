@@ -90,6 +90,10 @@ def critic_key(model: Any, dataset_id: str, seed: int) -> str:
     settings = {name: getattr(model, name) for name in CRITIC_ATTRIBUTES if hasattr(model, name)}
     settings["state_keys"] = list(model.policy.state_keys)
     settings["critic"] = type(model.policy.critic).__name__
+    # The data itself, not only its id: a dataset made again under the same id by another library version is
+    # other data, and a critic trained on the old one must not be reused on it.
+    if getattr(model, "data", None) is not None:
+        settings["data"] = model.data.fingerprint()
     digest = hashlib.sha1(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:12]
     return f"{settings['critic']}-{dataset_id.replace('/', '_')}-seed{seed}-{digest}"
 

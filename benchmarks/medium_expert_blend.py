@@ -81,6 +81,7 @@ def main() -> None:
     th.set_num_threads(1)
 
     from sb3_adt.benchmark.suites import SUITES, load_offline_data
+    from sb3_adt.common.losses import awr_weights
     from sb3_adt.common.relabel import CHUNK_ROWS, dataset_tensors
     from sb3_adt.iql import IQL
     from sb3_adt.vadt import VADT
@@ -106,7 +107,7 @@ def main() -> None:
             with th.no_grad():
                 adv = th.cat([policy.critic.advantage(states[i:i + CHUNK_ROWS], actions[i:i + CHUNK_ROWS])
                               for i in range(0, len(states), CHUNK_ROWS)]).numpy()  # fmt: skip
-            weights = np.minimum(np.exp(model.beta * adv), model.weight_clip)
+            weights = awr_weights(adv, model.beta, model.weight_clip).numpy()
 
             t = data.timesteps
             first_actions = actions[first].numpy()

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from sb3_adt.benchmark.report import markdown_table
+from sb3_adt.benchmark.report import diagnostics_table, markdown_table
 from sb3_adt.benchmark.runner import RunResult, build_kwargs
 from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, algorithm_applies, import_object
 
@@ -38,6 +38,21 @@ def test_markdown_table_mean_and_std_over_seeds():
     table = markdown_table(results, "test")
     assert "| dataset | vadt | dt | iql |" in table
     assert "85.0 ± 5.0" in table and "-3.0 *" in table and "(1 failed)" in table
+
+
+def test_diagnostics_table_marks_a_number_without_rows_instead_of_printing_nan():
+    # The stitch task's episodes all end by truncation within 3 / (1 - gamma) steps: no row has a Monte Carlo
+    # return to compare V with, so the run's diagnostics have no v_vs_mc.
+    short = {"weights": {"ess": 0.03, "clipped_frac": 0.01}, "beta_advantage_std": 12.0}
+    full = {**short, "v_vs_mc": {"corr": 0.8, "v_minus_mc_mean": -2.5}, "actor_fit": {"weighted_mse": 0.1}}
+    results = [
+        RunResult("vadt", "stitch", "x", 0, diagnostics=short),
+        RunResult("vadt", "hopper", "y", 0, diagnostics=full),
+    ]
+    rows = {line.split(" | ")[0]: line for line in diagnostics_table(results).splitlines()}
+    assert "nan" not in rows["| stitch"]
+    assert rows["| stitch"] == "| stitch | vadt | - | - | 12.00 | 0.030 | 0.0100 | - | - |"
+    assert rows["| hopper"] == "| hopper | vadt | 0.80 | -2.50 | 12.00 | 0.030 | 0.0100 | - | 0.100 |"
 
 
 def test_smoke_suite_writes_table_plots_and_results(tmp_path):

@@ -191,18 +191,22 @@ def diagnostics_table(results: list[Any]) -> str:
                 values.append(float(item))
         return float(np.mean(values)) if values else float("nan")
 
+    def cell(items: list[dict[str, Any]], digits: int, *path: str) -> str:
+        # "-", not "nan", where no run has the number: e.g. no row for V against the Monte Carlo returns when
+        # every episode ends by truncation within the diagnostics' horizon (the stitch task).
+        value = mean(items, *path)
+        return "-" if np.isnan(value) else f"{value:.{digits}f}"
+
     for (dataset, algorithm), items in sorted(rows.items(), key=lambda kv: (kv[0][0], _algorithm_order(kv[0][1]))):
         prompt = "-"
         if any("prompt" in d for d in items):
             prompt = f"{mean(items, 'prompt', 'mean'):.3f} ± {mean(items, 'prompt', 'std'):.3f}"
-        fitted = mean(items, "actor_fit", "weighted_mse")
-        fit = "-" if np.isnan(fitted) else f"{fitted:.3f}"
-        lines.append(
-            f"| {dataset} | {algorithm} | {mean(items, 'v_vs_mc', 'corr'):.2f} | "
-            f"{mean(items, 'v_vs_mc', 'v_minus_mc_mean'):.2f} | {mean(items, 'beta_advantage_std'):.2f} | "
-            f"{mean(items, 'weights', 'ess'):.3f} | {mean(items, 'weights', 'clipped_frac'):.4f} | {prompt} | "
-            f"{fit} |"
-        )
+        numbers = [
+            cell(items, 2, "v_vs_mc", "corr"), cell(items, 2, "v_vs_mc", "v_minus_mc_mean"),
+            cell(items, 2, "beta_advantage_std"), cell(items, 3, "weights", "ess"),
+            cell(items, 4, "weights", "clipped_frac"), prompt, cell(items, 3, "actor_fit", "weighted_mse"),
+        ]  # fmt: skip
+        lines.append(f"| {dataset} | {algorithm} | " + " | ".join(numbers) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -263,7 +267,9 @@ def write_results_page(out: Path, page: Path, suite: str, command: str) -> None:
         (out / "table_evaluations.md").read_text(),
         "## Critic diagnostics",
         "",
-        "Means over seeds, on the dataset's own rows: see `sb3_adt.benchmark.diagnostics` for what each column is.",
+        "Means over seeds, on the dataset's own rows: see `sb3_adt.benchmark.diagnostics` for what each column is. "
+        "`-`: no row to measure it on (V against the Monte Carlo returns needs episodes that terminate or run "
+        "on for 3 / (1 - gamma) steps before a truncation).",
         "",
         (out / "diagnostics.md").read_text(),
         "## Learning curves",

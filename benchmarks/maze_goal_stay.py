@@ -92,7 +92,9 @@ def main() -> None:
     distances = np.concatenate(reached)
     print(f"{args.dataset}: {len(distances)} observations; within {GOAL_RADIUS} of their desired goal: "
           f"{int((distances < GOAL_RADIUS).sum())}; within 1.0: {(distances < 1.0).mean():.3f}")  # fmt: skip
-    eval_spec = dataset.recover_environment(eval_env=True).spec
+    recovered = dataset.recover_environment(eval_env=True)
+    eval_spec = recovered.spec
+    recovered.close()
     for algo in args.algos:
         for seed in args.seeds:
             path = pathlib.Path(args.out) / "runs" / algo / args.dataset / f"seed_{seed}" / "model.zip"

@@ -10,7 +10,9 @@ evaluation seeds and episodes), and prints each seed's final return, its median 
     python benchmarks/iql_actor_budget.py --dataset halfcheetah-medium-replay --steps 20000 --batch-size 256
 
 Run it after ``python -m sb3_adt.benchmark --suite cpu`` has trained the dataset's V-ADT or IQL runs (``--out`` and
-``--minari-root`` as there), so that their critics are in the cache. Its own logs go to a temporary folder.
+``--minari-root`` as there), so that their critics are in the cache; ``--train-missing-critic`` pretrains a missing
+one with the suite's settings instead (the pretraining is deterministic: on one machine a critic trained again is
+the cached one to the bit). Its own logs go to a temporary folder.
 """
 
 from __future__ import annotations
@@ -33,6 +35,11 @@ def main() -> None:
         "--eval-freq", type=int, default=None, help="actor steps between evaluations (default: only at the end)"
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument(
+        "--train-missing-critic",
+        action="store_true",
+        help="pretrain (and cache) a seed's critic with the suite's settings when the cache lacks it",
+    )
     parser.add_argument("--out", default="benchmark_results/cpu", help="the suite's output folder")
     parser.add_argument("--minari-root", default="benchmark_results/minari", help="the suite's Minari storage")
     args = parser.parse_args()
@@ -56,7 +63,7 @@ def main() -> None:
                                         critic_dir=critic_dir)  # fmt: skip
         if result.error is not None:
             raise RuntimeError(result.error)
-        if not result.critic_cached:
+        if not result.critic_cached and not args.train_missing_critic:
             raise RuntimeError(f"seed {seed} had no cached critic and trained one: not the suite's critic")
         returns = np.array(result.final_returns)
         score = "" if refs is None else f", normalized {100 * (returns.mean() - refs[0]) / (refs[1] - refs[0]):.1f}"

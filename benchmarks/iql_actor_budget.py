@@ -45,6 +45,7 @@ def main() -> None:
     args = parser.parse_args()
     os.environ["MINARI_DATASETS_PATH"] = str(pathlib.Path(args.minari_root).resolve())
 
+    from sb3_adt.benchmark.report import normalized_scores
     from sb3_adt.benchmark.suites import SUITES, load_offline_data
     from sb3_adt.benchmark.training import train_and_evaluate
 
@@ -54,7 +55,8 @@ def main() -> None:
     # eval_freq (3000, 1000) give its runs' returns to the unit; other budgets differ by their reset states too.
     suite = replace(cpu, steps=args.steps, eval_freq=args.eval_freq or args.steps,
                     common={**cpu.common, "batch_size": args.batch_size})  # fmt: skip
-    data, eval_spec, refs = load_offline_data(suite.datasets[args.dataset])
+    dataset = suite.datasets[args.dataset]
+    data, eval_spec, refs = load_offline_data(dataset)
     critic_dir = str((pathlib.Path(args.out) / "critics").resolve())
     print(f"IQL on {args.dataset}: actor {args.steps} steps at batch {args.batch_size}, cached critics")
     for seed in args.seeds:
@@ -66,7 +68,8 @@ def main() -> None:
         if not result.critic_cached and not args.train_missing_critic:
             raise RuntimeError(f"seed {seed} had no cached critic and trained one: not the suite's critic")
         returns = np.array(result.final_returns)
-        score = "" if refs is None else f", normalized {100 * (returns.mean() - refs[0]) / (refs[1] - refs[0]):.1f}"
+        normalized = normalized_scores(dataset.dataset_id, returns.mean())
+        score = "" if normalized is None else f", normalized {float(normalized):.1f}"
         print(f"seed {seed}: final return {returns.mean():.0f}, median {np.median(returns):.0f}{score} "
               f"({result.wall_time_s:.0f} s)", flush=True)  # fmt: skip
 

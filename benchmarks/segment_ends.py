@@ -12,7 +12,10 @@ and padded after its end (masked, no loss), which the causal mask makes equivale
 
     python benchmarks/segment_ends.py --dataset walker2d-medium-expert --seeds 0 2 --out benchmark_results/probes
 
-Each finished (algorithm, seed) is written at once to ``<out>/runs/<algo>-ends/<dataset>/seed_<s>/result.json``
+``--sampling starts --io-init torch`` keeps the suite's sampler and gives the input embeddings and the action head
+PyTorch's default initialization instead (d3rlpy's DT initializes only its inner layers at N(0, 0.02)).
+
+Each finished (algorithm, seed) is written at once to ``<out>/runs/<algo>[-ends][-ioinit]/<dataset>/seed_<s>/``
 and skipped by a rerun. Set ``SB3_ADT_BEHAVIOR_DIR`` as for the suite.
 """
 
@@ -59,6 +62,11 @@ def main() -> None:
     parser.add_argument("--out", default="benchmark_results/probes", help="where the probe's runs go")
     parser.add_argument("--suite-out", default="benchmark_results/cpu", help="the suite's output (critic cache)")
     parser.add_argument("--minari-root", default="benchmark_results/minari", help="the suite's Minari storage")
+    parser.add_argument("--sampling", choices=["ends", "starts"], default="ends", help="starts: the suite's sampler")
+    parser.add_argument(
+        "--io-init", choices=["sb3_adt", "torch"], default="sb3_adt",
+        help="torch: the input embeddings and the action head keep PyTorch's default init (as d3rlpy's DT does)",
+    )  # fmt: skip
     args = parser.parse_args()
     os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_root).resolve())
 
@@ -67,24 +75,39 @@ def main() -> None:
     from sb3_adt.benchmark.training import train_and_evaluate
     from sb3_adt.common.samplers import SegmentSampler
 
-    SegmentSampler.sample = sample_ends  # type: ignore[method-assign]
+    label = "" if args.sampling == "starts" else "-ends"
+    if args.sampling == "ends":
+        SegmentSampler.sample = sample_ends  # type: ignore[method-assign]
+    if args.io_init == "torch":
+        label += "-ioinit"
+        from sb3_adt.common.transformer import CausalTransformer
+
+        original_init = CausalTransformer.__init__
+
+        def init_io_default(self, *a, **k):  # type: ignore[no-untyped-def]
+            original_init(self, *a, **k)
+            for name in ("embed_prompt", "embed_state", "embed_action", "action_head"):
+                if hasattr(self, name):
+                    getattr(self, name).reset_parameters()
+
+        CausalTransformer.__init__ = init_io_default  # type: ignore[method-assign]
     suite = SUITES["cpu"]
     data, eval_spec, refs = load_offline_data(suite.datasets[args.dataset])
     critic_dir = str((Path(args.suite_out) / "critics").resolve())
     for algo in args.algos:
         for seed in args.seeds:
-            directory = run_dir(Path(args.out), f"{algo}-ends", args.dataset, seed)
+            directory = run_dir(Path(args.out), f"{algo}{label}", args.dataset, seed)
             if (directory / "result.json").exists():
-                print(f"{algo}-ends seed {seed}: done already ({directory})")
+                print(f"{algo}{label} seed {seed}: done already ({directory})")
                 continue
             directory.mkdir(parents=True, exist_ok=True)
             result = train_and_evaluate(
                 algo, args.dataset, seed, suite, data, eval_spec, refs, str(directory), critic_dir=critic_dir
             )
-            result.algorithm = f"{algo}-ends"
+            result.algorithm = f"{algo}{label}"
             write_result(result, directory)
             summary = {k: getattr(result, k) for k in ("mean_returns", "final_normalized", "wall_time_s", "error")}
-            print(f"{algo}-ends seed {seed}: {json.dumps(summary, default=str)}", flush=True)
+            print(f"{algo}{label} seed {seed}: {json.dumps(summary, default=str)}", flush=True)
 
 
 if __name__ == "__main__":

@@ -267,3 +267,4 @@ def test_the_probes_suite_is_the_cpu_budget_with_a_longer_critic_and_its_probes_
         assert build_kwargs(probes, algorithm, dataset, 0) == {**base, **changed}
     notime = build_kwargs(probes, "vadt-notime", dataset, 0)
     assert notime == {**base, "policy_kwargs": {**base["policy_kwargs"], "timestep_embedding": False}}
+    assert build_kwargs(cpu, "dt-ends", dataset, 0) == {**build_kwargs(cpu, "dt", dataset, 0), "segment_anchor": "end"}

@@ -109,6 +109,32 @@ def test_segment_sampler_picks_episodes_by_length(short_dataset):
     assert counts.min() > 0.8 * counts.mean() and counts.max() < 1.2 * counts.mean()
 
 
+@pytest.mark.parametrize("anchor", ["start", "end"])
+def test_segment_anchor_decides_which_steps_are_trained_less(short_dataset, anchor):
+    data = OfflineData.from_minari(short_dataset)
+    k = 4
+    sampler = SegmentSampler(data.states, data.actions, np.zeros((data.n_steps, 0)), np.ones(data.n_steps),
+                             data.timesteps, data.episode_starts, data.episode_lengths, k, seed=2,
+                             anchor=anchor)  # fmt: skip
+    batch = sampler.sample(60_000)
+    trained = np.bincount(batch.indices[batch.masks.numpy() == 1], minlength=data.n_steps)
+    # Every row is drawn equally often; a row is trained by each drawn row whose segment holds it.
+    j, length = data.timesteps, np.repeat(data.episode_lengths, data.episode_lengths)
+    expected = np.minimum(j + 1, k) if anchor == "start" else np.minimum(length - j, k)
+    np.testing.assert_allclose(trained / trained.sum(), expected / expected.sum(), atol=0.004)
+    first, middle = data.episode_starts[2], data.episode_starts[2] + 3  # the 7-step episode's steps 0 and 3
+    ratio = trained[first] / trained[middle]
+    # Drawn starts train an episode's first step K times less than a middle one; drawn ends as much.
+    assert ratio == pytest.approx(1 / k if anchor == "start" else 1.0, rel=0.1)
+
+
+def test_segment_sampler_refuses_an_unknown_anchor(short_dataset):
+    data = OfflineData.from_minari(short_dataset)
+    with pytest.raises(ValueError, match="anchor must be one of 'start', 'end', got 'middle'"):
+        SegmentSampler(data.states, data.actions, np.zeros((data.n_steps, 0)), np.ones(data.n_steps),
+                       data.timesteps, data.episode_starts, data.episode_lengths, 4, anchor="middle")  # fmt: skip
+
+
 def test_transition_sampler(pendulum_dataset):
     data = OfflineData.from_minari(pendulum_dataset)
     sampler = TransitionSampler(data.states, data.actions, data.rewards, data.next_states,

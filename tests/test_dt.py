@@ -73,6 +73,17 @@ def test_target_return_is_saved(dt, tmp_path):
     np.testing.assert_allclose(a1, a2, atol=1e-6)
 
 
+def test_segment_anchor_reaches_the_sampler_and_is_saved(pendulum_dataset, tmp_path):
+    model = DT("TransformerPolicy", dataset="test/pendulum-mixed-v0", segment_anchor="end", **SMALL).learn(2)
+    assert model._segment_sampler.anchor == "end"
+    model.save(tmp_path / "dt.zip")
+    loaded = DT.load(tmp_path / "dt.zip", dataset="test/pendulum-mixed-v0").learn(2)
+    assert loaded.segment_anchor == "end" and loaded._segment_sampler.anchor == "end"
+    assert DT("TransformerPolicy", dataset="test/pendulum-mixed-v0", **SMALL).segment_anchor == "start"
+    with pytest.raises(ValueError, match="segment_anchor must be one of 'start', 'end', got 'begin'"):
+        DT("TransformerPolicy", dataset="test/pendulum-mixed-v0", segment_anchor="begin", **SMALL)
+
+
 def test_return_to_go_prompt_relabel_needs_returns():
     prompt = ReturnToGoPrompt(10.0, scale=0.5)
     states = th.zeros(3, 2)

@@ -25,13 +25,14 @@ def layout(lengths: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
 
 
 @SETTINGS
-@given(lengths=episode_lengths, context_len=st.integers(1, 30), batch_size=st.integers(1, 16), seed=seeds)
-def test_segments_stay_inside_their_episode(lengths, context_len, batch_size, seed):
+@given(lengths=episode_lengths, context_len=st.integers(1, 30), batch_size=st.integers(1, 16), seed=seeds,
+       anchor=st.sampled_from(["start", "end"]))  # fmt: skip
+def test_segments_stay_inside_their_episode(lengths, context_len, batch_size, seed, anchor):
     starts, episode, timesteps, rows = layout(lengths)
     # Every field holds its row number (+1 for the weights, so that a zeroed weight is not a real one).
     values = rows.astype(np.float32)[:, None]
     sampler = SegmentSampler(values, values.repeat(2, 1), values, rows + 1.0, timesteps, starts, lengths, context_len,
-                             seed=seed)  # fmt: skip
+                             seed=seed, anchor=anchor)  # fmt: skip
     batch = sampler.sample(batch_size)
     idx, masks = batch.indices, batch.masks.numpy()
     assert idx.shape == masks.shape == (batch_size, context_len)
@@ -42,13 +43,21 @@ def test_segments_stay_inside_their_episode(lengths, context_len, batch_size, se
     # Each segment starts on a real step and every row it gathers lies in that step's episode.
     assert np.all(masks[:, 0] == 1)
     assert np.all((idx >= starts[ep][:, None]) & (idx <= last[:, None]))
-    # Real steps: a prefix of exactly min(K, steps left in the episode), consecutive rows.
-    n_real = np.minimum(context_len, last - first + 1)
+    # Real steps: a prefix of consecutive rows, K of them unless the episode cuts the segment: at its end when
+    # the drawn step is the segment's start, at its start when it is the segment's end.
+    n_real = masks.sum(1).astype(np.int64)
     offsets = np.arange(context_len)
     np.testing.assert_array_equal(masks, (offsets[None] < n_real[:, None]).astype(np.float32))
+    if anchor == "start":
+        np.testing.assert_array_equal(n_real, np.minimum(context_len, last - first + 1))
+    else:
+        cut = n_real < context_len
+        np.testing.assert_array_equal(first[cut], starts[ep][cut])
     real = masks.astype(bool)
     np.testing.assert_array_equal(idx[real], (first[:, None] + offsets[None])[real])
-    np.testing.assert_array_equal(idx[~real], np.broadcast_to(last[:, None], idx.shape)[~real])
+    # Padding repeats the segment's last real row (for drawn starts, the episode's last row).
+    segment_end = first + n_real - 1
+    np.testing.assert_array_equal(idx[~real], np.broadcast_to(segment_end[:, None], idx.shape)[~real])
 
     states, actions, prompts = batch.states.numpy(), batch.actions.numpy(), batch.prompts.numpy()
     weights, steps = batch.weights.numpy(), batch.timesteps.numpy()

@@ -63,6 +63,12 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     "dt": AlgorithmSpec(
         "sb3_adt.dt:DT", uses_critic=False, description="DT: return-to-go prompt, regression loss, no critic"
     ),
+    "dt-ends": AlgorithmSpec(
+        "sb3_adt.dt:DT",
+        kwargs={"segment_anchor": "end"},
+        uses_critic=False,
+        description="probe: DT with segment ends drawn uniformly, as d3rlpy's DT",
+    ),
     "iql": AlgorithmSpec(
         "sb3_adt.iql:IQL", uses_transformer=False, description="IQL: the embedded critic and an AWR MLP actor"
     ),

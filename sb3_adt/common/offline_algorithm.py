@@ -26,8 +26,9 @@ from sb3_adt.common.losses import weighted_regression
 from sb3_adt.common.policies import HierarchicalTransformerPolicy
 from sb3_adt.common.precision import bf16_is_fast
 from sb3_adt.common.relabel import dataset_tensors, log_loss_weights, relabel_rows
-from sb3_adt.common.samplers import SegmentSampler, TransitionSampler
+from sb3_adt.common.samplers import SEGMENT_ANCHORS, SegmentSampler, TransitionSampler
 from sb3_adt.common.validation import (
+    check_choice,
     check_dataset_spaces,
     check_env_spaces,
     check_keywords,
@@ -70,6 +71,9 @@ class OfflineAlgorithm(BaseAlgorithm):
     :param critic_batch_size: critic minibatch size (transitions)
     :param reward_scale: critic rewards are ``reward * reward_scale + reward_shift``
     :param reward_shift: see ``reward_scale`` (e.g. -1 for AntMaze)
+    :param segment_anchor: ``"start"`` (the original DT's sampling) or ``"end"``: whether the step drawn uniformly
+        from the dataset starts or ends a training segment. Drawn starts train an episode's first ``K - 1`` steps
+        least, drawn ends its last ones (see :class:`~sb3_adt.common.samplers.SegmentSampler`)
     :param download: download a dataset id that is not present locally
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy on creation
@@ -103,6 +107,7 @@ class OfflineAlgorithm(BaseAlgorithm):
         critic_batch_size: int = 256,
         reward_scale: float = 1.0,
         reward_shift: float = 0.0,
+        segment_anchor: Literal["start", "end"] = "start",
         download: bool = False,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -118,6 +123,7 @@ class OfflineAlgorithm(BaseAlgorithm):
             critic_batch_size=critic_batch_size, reward_scale=reward_scale, reward_shift=reward_shift,
         )  # fmt: skip
         policy_class = self._get_policy_from_name(policy) if isinstance(policy, str) else policy
+        check_choice("segment_anchor", segment_anchor, SEGMENT_ANCHORS)
         check_keywords("policy_kwargs", policy_kwargs or {}, policy_class)
         data = load_checked_data(dataset, download, context_len)
         super().__init__(
@@ -137,6 +143,7 @@ class OfflineAlgorithm(BaseAlgorithm):
         self.data = data
         self.batch_size = batch_size
         self.context_len = context_len
+        self.segment_anchor = segment_anchor
         self.warmup_steps = warmup_steps
         self.max_grad_norm = max_grad_norm
         self.bf16 = bf16
@@ -385,6 +392,7 @@ class OfflineAlgorithm(BaseAlgorithm):
         return SegmentSampler(
             states, actions, prompts, weights, data.timesteps, data.episode_starts, data.episode_lengths,
             self.context_len, device=self.device, seed=None if self.seed is None else self.seed + 1,
+            anchor=self.segment_anchor,
         )  # fmt: skip
 
     # ---- training -------------------------------------------------------------------------------------------

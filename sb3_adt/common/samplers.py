@@ -9,6 +9,9 @@ import torch as th
 
 from sb3_adt.common.validation import check_choice, check_int
 
+#: What the uniformly drawn step of a segment is (see :class:`SegmentSampler`).
+SEGMENT_ANCHORS = ("start", "end")
+
 
 class TransitionBatch(NamedTuple):
     states: th.Tensor
@@ -86,10 +89,16 @@ class SegmentSampler(_SamplerRng):
     """
     Segments of ``context_len`` consecutive steps for the transformer.
 
-    The episode is chosen in proportion to its length and the start uniformly within it, so every dataset step
-    starts a segment equally often; steps past the episode end are right-padded (causal attention keeps right
-    padding from reaching real tokens, while left padding would shift the real tokens' positions) and masked out
-    of the loss.
+    The episode is chosen in proportion to its length, then one of its steps uniformly: with ``anchor="start"``
+    (the original DT's sampling) that step starts the segment, with ``anchor="end"`` it ends it. Steps past the
+    segment's last real step are right-padded (causal attention keeps right padding from reaching real tokens,
+    while left padding would shift the real tokens' positions) and masked out of the loss.
+
+    The anchor decides which steps get less loss. Drawn starts put step ``j < K - 1`` of an episode in only
+    ``j + 1`` of the ``K`` segments that hold a middle step, so an episode's first steps, where every evaluation
+    episode begins with a short history, are trained least; drawn ends do the same to its last ``K - 1`` steps
+    instead. Where the data's behaviours part at the first steps (a medium-expert mix started from the same
+    reset states), ``"end"`` fits them better.
 
     :param states: normalized states, (N, state_dim)
     :param actions: actions scaled to [-1, 1], (N, action_dim)
@@ -101,6 +110,7 @@ class SegmentSampler(_SamplerRng):
     :param context_len: K, the number of timesteps per segment
     :param device: torch device of the batches
     :param seed: seed of the sampler's own generator
+    :param anchor: ``"start"`` or ``"end"``: whether the uniformly drawn step starts or ends its segment
     """
 
     def __init__(
@@ -115,7 +125,10 @@ class SegmentSampler(_SamplerRng):
         context_len: int,
         device: th.device | str = "cpu",
         seed: int | None = None,
+        anchor: str = "start",
     ) -> None:
+        check_choice("anchor", anchor, SEGMENT_ANCHORS)
+        self.anchor = anchor
         to = lambda x: th.as_tensor(np.asarray(x, dtype=np.float32), device=device)  # noqa: E731
         self.states, self.actions, self.prompts, self.weights = to(states), to(actions), to(prompts), to(weights)
         self.timesteps = th.as_tensor(np.asarray(timesteps, dtype=np.int64), device=device)
@@ -133,11 +146,15 @@ class SegmentSampler(_SamplerRng):
     def sample(self, batch_size: int) -> SegmentBatch:
         episodes = self._episode_cdf.searchsorted(self.rng.random(batch_size), side="right")
         lengths = self.episode_lengths[episodes]
-        starts = (self.rng.random(batch_size) * lengths).astype(np.int64)
+        drawn = (self.rng.random(batch_size) * lengths).astype(np.int64)
+        if self.anchor == "start":
+            starts, ends = drawn, np.minimum(drawn + self.context_len, lengths) - 1
+        else:
+            starts, ends = np.maximum(drawn - self.context_len + 1, 0), drawn
         positions = starts[:, None] + self._offsets[None, :]
-        valid = positions < lengths[:, None]
-        # Padding gathers the episode's last row so that every index is in range; its mask is zero.
-        rows = self.episode_starts[episodes][:, None] + np.minimum(positions, lengths[:, None] - 1)
+        valid = positions <= ends[:, None]
+        # Padding gathers the segment's last real row so that every index is in range; its mask is zero.
+        rows = self.episode_starts[episodes][:, None] + np.minimum(positions, ends[:, None])
         idx = th.as_tensor(rows, device=self.device)
         masks = th.as_tensor(valid, dtype=th.float32, device=self.device)
         timesteps = self.timesteps[idx]

@@ -28,6 +28,9 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 
+# The sibling script (this folder is on sys.path when a script in it runs): the same projection as there.
+from medium_expert_blend import on_line
+
 #: Step ranges of an episode whose action error is printed, each read from a segment that starts at its first step.
 RANGES = {"t=0": (0, 1), "t=1-4": (1, 5), "t=5-19": (5, 20), "t=100-119": (100, 120), "t=500-519": (500, 520)}
 
@@ -50,12 +53,6 @@ def segment_errors(model, sampler, episodes: np.ndarray) -> dict[str, float]:  #
         per_step = (pred - sampler.actions[rows]).pow(2).mean(-1)
         errors[name] = float(per_step[:, lo - seg_start : hi - seg_start].mean())
     return errors
-
-
-def on_line(action: np.ndarray, medium: np.ndarray, expert: np.ndarray) -> float:
-    """Where ``action`` projects on the line from ``medium`` (0) to ``expert`` (1)."""
-    line = expert - medium
-    return float(np.dot(action - medium, line) / np.dot(line, line))
 
 
 def main() -> None:

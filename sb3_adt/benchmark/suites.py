@@ -60,6 +60,25 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     "vadt-qprompt": AlgorithmSpec(
         "sb3_adt.vadt:VADT", kwargs={"train_prompt": "q"}, description="probe: trained on the prompt Q(s, a)"
     ),
+    "vadt-ends": AlgorithmSpec(
+        "sb3_adt.vadt:VADT", kwargs={"segment_anchor": "end"}, description="probe: segment ends drawn uniformly"
+    ),
+    "vadt-notime-ends": AlgorithmSpec(
+        "sb3_adt.vadt:VADT",
+        kwargs={"segment_anchor": "end"},
+        policy_kwargs={"timestep_embedding": False},
+        description="probe: no timestep embedding and segment ends drawn uniformly",
+    ),
+    "vadt-selfnorm": AlgorithmSpec(
+        "sb3_adt.vadt:VADT",
+        kwargs={"self_normalize_weights": True},
+        description="probe: AWR weights divided by their batch sum (self-normalized)",
+    ),
+    "vadt-b256": AlgorithmSpec(
+        "sb3_adt.vadt:VADT",
+        kwargs={"batch_size": 256, "learning_rate": 4e-4},
+        description="probe: batch 256 with the learning rate scaled with it (4e-4)",
+    ),
     "dt": AlgorithmSpec(
         "sb3_adt.dt:DT", uses_critic=False, description="DT: return-to-go prompt, regression loss, no critic"
     ),
@@ -320,6 +339,22 @@ SUITES: dict[str, Suite] = {
         description="about 1.5 hours on 2 cores: the cpu suite's hopper medium-replay with a 60k-step critic, for "
         "what a longer-trained critic changes for IQL and for V-ADT with and without its history, prompt and "
         "timestep embedding",
+    ),
+    "awr": replace(
+        _CPU,
+        datasets={
+            name: _cpu_mujoco(env, level)
+            for name, (env, level) in {
+                "hopper-medium-expert": ("hopper", "medium-expert"),
+                "hopper-medium-replay": ("hopper", "medium-replay"),
+                "walker2d-medium-replay": ("walker2d", "medium-replay"),
+                "walker2d-medium-expert": ("walker2d", "medium-expert"),
+            }.items()
+        },
+        algorithms=("vadt-notime", "vadt-ends", "vadt-notime-ends", "vadt-selfnorm", "vadt-qprompt", "vadt-b256"),
+        seeds=1,
+        description="the cpu suite's budget and critics, one change at a time from V-ADT's defaults (screened on "
+        "seed 0; the baseline is the cpu suite's own V-ADT): what makes the AWR transformer slow at a small budget",
     ),
     "paper": Suite(
         datasets={

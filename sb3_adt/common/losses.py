@@ -22,7 +22,9 @@ def awr_weights(advantages: th.Tensor | np.ndarray, beta: float, clip: float = 1
     return th.exp((beta * advantages).clamp(max=float(np.log(clip))))
 
 
-def weighted_regression(pred: th.Tensor, target: th.Tensor, weights: th.Tensor, masks: th.Tensor) -> th.Tensor:
+def weighted_regression(
+    pred: th.Tensor, target: th.Tensor, weights: th.Tensor, masks: th.Tensor, self_normalize: bool = False
+) -> th.Tensor:
     """
     Masked, weighted per-timestep action regression, the loss of every low-level policy here.
 
@@ -33,9 +35,15 @@ def weighted_regression(pred: th.Tensor, target: th.Tensor, weights: th.Tensor, 
     :param target: dataset actions, (B, K, action_dim)
     :param weights: per-step weights, (B, K)
     :param masks: 1 on real steps, 0 on padding, (B, K)
+    :param self_normalize: divide by the batch's sum of weights instead of its number of real steps (the
+        self-normalized estimator): the step size then no longer swings with how large a batch's advantages
+        happen to be, at the price of a small bias towards the batch's best steps
     """
     per_step = (pred - target).pow(2).mean(-1)
-    return (per_step * weights * masks).sum() / masks.sum().clamp(min=1.0)
+    masked = weights * masks
+    if self_normalize:
+        return (per_step * masked).sum() / masked.sum().clamp(min=1e-12)
+    return (per_step * masked).sum() / masks.sum().clamp(min=1.0)
 
 
 def effective_sample_share(weights: th.Tensor) -> float:

@@ -91,6 +91,8 @@ class OfflineAlgorithm(BaseAlgorithm):
     _critic_sampler: Any = None
     # Policy arguments that rebuild the layout of a zip saved by an older sb3_adt (set by ``load``, saved again).
     _legacy_policy_kwargs: dict[str, Any] = {}
+    # The AWR algorithms take it as an argument (see weighted_regression); DT's weights are all one.
+    self_normalize_weights: bool = False
 
     def __init__(
         self,
@@ -490,7 +492,9 @@ class OfflineAlgorithm(BaseAlgorithm):
         batch = self._segment_sampler.sample(self.batch_size)
         with th.autocast(device_type=self.device.type, dtype=th.bfloat16, enabled=self.bf16_enabled):
             pred = self.policy.transformer(batch.prompts, batch.states, batch.actions, batch.timesteps)
-        loss = weighted_regression(pred.float(), batch.actions, batch.weights, batch.masks)
+        loss = weighted_regression(
+            pred.float(), batch.actions, batch.weights, batch.masks, self_normalize=self.self_normalize_weights
+        )
         lr = self._update_learning_rate_warmup()
         self.policy.optimizer.zero_grad(set_to_none=True)
         loss.backward()

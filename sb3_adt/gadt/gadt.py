@@ -74,6 +74,8 @@ class GADT(OfflineAlgorithm):
     :param low_level_goal: give the low-level transformer the episode's ``desired_goal`` in its state besides the
         subgoal. Off by default: the paper's low-level policy is ``pi(a | s, subgoal)``, and with the data's own goal
         in view the transformer can clone the data's goal-reaching and ignore the subgoal.
+    :param self_normalize_weights: divide the loss by the batch's sum of AWR weights rather than by its number of
+        steps (:func:`~sb3_adt.common.losses.weighted_regression`); off is the paper's loss
     :param weight_clip: upper bound of the AWR weights, low and high level
     :param p_curr: probability of the current step as the value's goal
     :param p_traj: probability of a geometric-future step of the same episode as the value's goal
@@ -114,6 +116,7 @@ class GADT(OfflineAlgorithm):
         train_prompt: str = "hindsight",
         low_level_goal: bool = False,
         weight_clip: float = 100.0,
+        self_normalize_weights: bool = False,
         p_curr: float = 0.2,
         p_traj: float = 0.5,
         p_random: float = 0.3,
@@ -153,6 +156,7 @@ class GADT(OfflineAlgorithm):
         self.low_level_goal = bool(low_level_goal)
         self.train_prompt = train_prompt
         self.weight_clip = weight_clip
+        self.self_normalize_weights = self_normalize_weights
         self.p_curr, self.p_traj, self.p_random = p_curr, p_traj, p_random
         self.high_level_goals = high_level_goals
         self.goal_radius = goal_radius

@@ -42,6 +42,8 @@ class VADT(OfflineAlgorithm):
     :param prompt: ``"value"`` (V-ADT) or ``"none"`` (the transformer trained with AWR alone, an ablation)
     :param tokens_per_step: 2 (``[prompt ; state]`` and action, the paper's choice) or 3 (a separate prompt token,
         DT's tokenization, an ablation)
+    :param self_normalize_weights: divide the loss by the batch's sum of AWR weights rather than by its number of
+        steps (:func:`~sb3_adt.common.losses.weighted_regression`); off is the paper's loss
     :param weight_clip: upper bound of the AWR weights
     :param gamma: discount factor of the critic
     :param expectile: IQL expectile tau (0.7 MuJoCo, 0.9 AntMaze)
@@ -72,6 +74,7 @@ class VADT(OfflineAlgorithm):
         prompt: str = "value",
         tokens_per_step: int = 2,
         weight_clip: float = 100.0,
+        self_normalize_weights: bool = False,
         gamma: float = 0.99,
         expectile: float = 0.7,
         critic_learning_rate: float = 3e-4,
@@ -99,6 +102,7 @@ class VADT(OfflineAlgorithm):
         self.prompt = prompt
         self.tokens_per_step = tokens_per_step
         self.weight_clip = weight_clip
+        self.self_normalize_weights = self_normalize_weights
         self.gamma = gamma
         self.expectile = expectile
         self.critic_learning_rate = critic_learning_rate

@@ -259,7 +259,7 @@ def plot_learning_curves(
     plt = _pyplot()
     if isinstance(results, (str, os.PathLike)):
         results = json.loads((Path(results) / "results.json").read_text())
-    runs = [_as_dict(r) for r in results]  # type: ignore[union-attr]  # a folder was read into a list above
+    runs = [_as_dict(r) for r in results]
     datasets = sorted({r["dataset"] for r in runs})
     cols = min(3, max(1, len(datasets)))
     rows = math.ceil(max(1, len(datasets)) / cols)

@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import io
-import math
 import os
 import pathlib
-import time
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from typing import Any, Literal, TypeVar, cast
 
 import minari
@@ -15,18 +13,15 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import configure_logger
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
-from sb3_adt.common import callbacks, export, save_util
+from sb3_adt.common import export, save_util
 from sb3_adt.common.datasets import LEGACY_STATE_KEYS, OfflineData
-from sb3_adt.common.losses import weighted_regression
 from sb3_adt.common.policies import HierarchicalTransformerPolicy
-from sb3_adt.common.precision import bf16_is_fast
 from sb3_adt.common.relabel import dataset_tensors, log_loss_weights, relabel_rows
 from sb3_adt.common.samplers import SEGMENT_ANCHORS, SegmentSampler, TransitionSampler
+from sb3_adt.common.training_loop import WARMUP_FRACTION, OfflineTrainingLoop
 from sb3_adt.common.validation import (
     check_choice,
     check_dataset_spaces,
@@ -38,13 +33,12 @@ from sb3_adt.common.validation import (
 )
 from sb3_adt.common.wrappers import flatten_nested_goals
 
-#: The longest warm-up, as a share of the steps that a ``learn`` call ends at.
-WARMUP_FRACTION = 0.1
+__all__ = ["WARMUP_FRACTION", "OfflineAlgorithm"]
 
 SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
 
 
-class OfflineAlgorithm(BaseAlgorithm):
+class OfflineAlgorithm(OfflineTrainingLoop):
     """
     Base of the offline algorithms: a dataset in, ``learn()`` over gradient steps of the low-level transformer.
 
@@ -85,14 +79,8 @@ class OfflineAlgorithm(BaseAlgorithm):
 
     policy: HierarchicalTransformerPolicy
     policy_class: type[HierarchicalTransformerPolicy]
-    # The random state read by ``load``, applied by the next ``learn`` (see _get_rng_state).
-    _pending_rng_state: dict | None = None
-    # The critic's sampler while ``pretrain_critic`` runs (its state is saved by a checkpoint taken then).
-    _critic_sampler: Any = None
     # Policy arguments that rebuild the layout of a zip saved by an older sb3_adt (set by ``load``, saved again).
     _legacy_policy_kwargs: dict[str, Any] = {}
-    # The AWR algorithms take it as an argument (see weighted_regression); DT's weights are all one.
-    self_normalize_weights: bool = False
 
     def __init__(
         self,
@@ -350,19 +338,6 @@ class OfflineAlgorithm(BaseAlgorithm):
         """The attributes that rebuild a model saved by sb3_adt 0.1.0 as it was, where the defaults changed since."""
         return {"_legacy_policy_kwargs": {"state_keys": LEGACY_STATE_KEYS, "embedding_norm": False}}
 
-    # ---- hooks of the concrete algorithms ------------------------------------------------------------------
-
-    def _critic_update(self, sampler: TransitionSampler) -> dict[str, th.Tensor]:
-        """One gradient step of the embedded critic."""
-        return {}
-
-    def _relabel(self, rows: np.ndarray, states: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """
-        Training prompts (n, prompt_dim) and loss weights (n,) of the dataset rows ``rows``, from the trained
-        critic and high-level policy; ``states`` and ``actions`` are those rows, normalized and scaled.
-        """
-        raise NotImplementedError
-
     # ---- data -----------------------------------------------------------------------------------------------
 
     def _require_data(self) -> OfflineData:
@@ -396,181 +371,3 @@ class OfflineAlgorithm(BaseAlgorithm):
             self.context_len, device=self.device, seed=None if self.seed is None else self.seed + 1,
             anchor=self.segment_anchor,
         )  # fmt: skip
-
-    # ---- training -------------------------------------------------------------------------------------------
-
-    def pretrain_critic(
-        self,
-        progress_bar: bool = False,
-        checkpoint: Callable[[OfflineAlgorithm], None] | None = None,
-        checkpoint_every: int = 0,
-    ) -> None:
-        """
-        Pretrain the embedded critic for ``critic_steps`` gradient steps (done once, by the first ``learn``).
-
-        A critic stopped part-way goes on where it stopped: a model whose ``pretrain_critic`` was interrupted
-        after its ``checkpoint`` saved it continues from that step, with the critic sampler's and torch's random
-        states of then, and ends with the critic an uninterrupted pretraining gives, bit for bit on CPU.
-
-        :param progress_bar: display a progress bar using tqdm and rich
-        :param checkpoint: called with the model every ``checkpoint_every`` steps (not after the last one), to
-            save it (``model.save``; the benchmark keeps only the critic's part)
-        :param checkpoint_every: steps between two calls of ``checkpoint`` (0: never)
-        """
-        if getattr(self, "_logger", None) is None:
-            self._logger = configure_logger(self.verbose, self.tensorboard_log, "critic")
-        sampler = self._make_transition_sampler()
-        # A loaded model that stopped part-way (or was saved before pretraining) continues its random streams; a
-        # pretrained one keeps its saved state for the next learn.
-        resumed = None
-        if not self.critic_pretrained:
-            resumed, self._pending_rng_state = self._pending_rng_state, None
-        if resumed is not None:
-            save_util.restore_torch_rng_state(resumed, self.device)
-            if resumed.get("critic_sampler") is not None:
-                sampler.set_rng_state(resumed["critic_sampler"])
-        first = 0 if self.critic_pretrained else self._critic_num_timesteps
-        steps = range(first, self.critic_steps)
-        if progress_bar and self.critic_steps > first:
-            from tqdm.rich import tqdm
-
-            steps = tqdm(steps, desc="critic", total=self.critic_steps, initial=first)
-        start = time.time()
-        log_every = max(1, self.critic_steps // 20)
-        self._critic_sampler = sampler
-        try:
-            for step in steps:
-                logs = self._critic_update(sampler)
-                self._critic_num_timesteps += 1
-                if (step + 1) % log_every == 0 or step + 1 == self.critic_steps:
-                    # The critics return tensors: only logged steps wait for the device.
-                    for key, value in logs.items():
-                        self.logger.record(f"critic/{key}", float(value))
-                    self.logger.record("critic/steps", self._critic_num_timesteps)
-                    rate = (step + 1 - first) / max(time.time() - start, 1e-9)
-                    self.logger.record("critic/steps_per_second", rate)
-                    self.logger.dump(step=self._critic_num_timesteps)
-                due = checkpoint_every > 0 and (step + 1) % checkpoint_every == 0 and step + 1 < self.critic_steps
-                if checkpoint is not None and due:
-                    checkpoint(self)
-        finally:
-            self._critic_sampler = None
-        self.critic_pretrained = True
-        self._segment_sampler = None
-
-    @property
-    def warmup_length(self) -> int:
-        """
-        The warm-up of the current ``learn``: ``warmup_steps``, but never more than a tenth of the run's steps
-        (``WARMUP_FRACTION`` of the ``num_timesteps`` that ``learn`` ends at), so that a short run trains at its
-        learning rate for most of its steps.
-        """
-        end = getattr(self, "_total_timesteps", 0) or self.warmup_steps
-        return max(1, min(self.warmup_steps, int(WARMUP_FRACTION * end)))
-
-    def _update_learning_rate_warmup(self) -> float:
-        base = self.lr_schedule(self._current_progress_remaining)
-        lr = base * min(1.0, (self._n_updates + 1) / self.warmup_length)
-        for group in self.policy.optimizer.param_groups:
-            group["lr"] = lr
-        return lr
-
-    @property
-    def bf16_enabled(self) -> bool:
-        """Whether the critic and the transformer train under bf16 autocast on this device (``bf16`` resolved)."""
-        return bf16_is_fast(self.device) if self.bf16 == "auto" else bool(self.bf16)
-
-    def train_step(self) -> dict[str, th.Tensor | float]:
-        """
-        One gradient step of the low-level transformer on a batch of relabeled segments.
-
-        Only the forward pass runs under autocast; the loss is computed in fp32 and the fp32 master weights are
-        updated. The loss is returned as a tensor, so that nothing waits for the device until it is logged.
-        """
-        assert self._segment_sampler is not None
-        self.policy.set_training_mode(True)
-        batch = self._segment_sampler.sample(self.batch_size)
-        with th.autocast(device_type=self.device.type, dtype=th.bfloat16, enabled=self.bf16_enabled):
-            pred = self.policy.transformer(batch.prompts, batch.states, batch.actions, batch.timesteps)
-        loss = weighted_regression(
-            pred.float(), batch.actions, batch.weights, batch.masks, self_normalize=self.self_normalize_weights
-        )
-        lr = self._update_learning_rate_warmup()
-        self.policy.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if math.isfinite(self.max_grad_norm):
-            th.nn.utils.clip_grad_norm_(self.policy.transformer.parameters(), self.max_grad_norm, foreach=True)
-        self.policy.optimizer.step()
-        self._n_updates += 1
-        return {"actor_loss": loss.detach(), "learning_rate": lr}
-
-    def _setup_learn(
-        self,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        reset_num_timesteps: bool = True,
-        tb_log_name: str = "run",
-        progress_bar: bool = False,
-    ) -> tuple[int, BaseCallback]:
-        return callbacks.setup_learn(self, total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
-
-    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
-        return callbacks.init_callback(self, callback, progress_bar)
-
-    def learn(
-        self: SelfOfflineAlgorithm,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 1000,
-        tb_log_name: str | None = None,
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfOfflineAlgorithm:
-        """
-        Train the low-level transformer for ``total_timesteps`` gradient steps (after the critic pretraining,
-        the first time only).
-
-        A learning-rate schedule is called with SB3's progress ``1 - num_timesteps / total``, where ``total`` is
-        the end of this call (``num_timesteps + total_timesteps`` with ``reset_num_timesteps=False``); the linear
-        warm-up counts ``_n_updates``.
-
-        Exact resume: a model saved after N steps (by ``save`` or a ``CheckpointCallback``), loaded with
-        ``load(path, dataset=...)`` and trained on with ``learn(M, reset_num_timesteps=False)`` ends with the
-        weights of one ``learn(N + M)``, bit for bit on CPU; :mod:`sb3_adt.common.save_util` says what that needs.
-
-        :param total_timesteps: gradient steps of the transformer
-        :param callback: callback(s) called after every gradient step
-        :param log_interval: gradient steps between two logger dumps
-        :param tb_log_name: the name of the run for TensorBoard logging (default: the algorithm's, ``"VADT"``)
-        :param reset_num_timesteps: whether or not to reset the current timestep number (used in logging)
-        :param progress_bar: display a progress bar using tqdm and rich
-        """
-        self._require_data()
-        total_timesteps, callback = self._setup_learn(
-            total_timesteps, callback, reset_num_timesteps, tb_log_name or type(self).__name__, progress_bar
-        )
-        # A loaded model continues from its saved random state, whatever ran since load (a model saved before or
-        # during its critic pretraining: from there, by pretrain_critic).
-        if not self.critic_pretrained:
-            self.pretrain_critic(progress_bar)
-        resumed, self._pending_rng_state = self._pending_rng_state, None
-        if resumed is not None:
-            save_util.restore_torch_rng_state(resumed, self.device)
-        if self._segment_sampler is None:
-            self._segment_sampler = self._make_segment_sampler()
-            if resumed is not None and resumed.get("segment_sampler") is not None:
-                self._segment_sampler.set_rng_state(resumed["segment_sampler"])
-        # Callbacks and time/fps start after the critic, so that they measure the transformer alone.
-        self.start_time = time.time_ns()
-        callback.on_training_start(locals(), globals())
-        while self.num_timesteps < total_timesteps:
-            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
-            logs = self.train_step()
-            self.num_timesteps += 1
-            callback.update_locals(locals())
-            if not callback.on_step():
-                break
-            if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval == 0:
-                callbacks.dump_logs(self, logs)
-        callback.on_training_end()
-        return self

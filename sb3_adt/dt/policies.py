@@ -25,7 +25,8 @@ class DTPolicy(HierarchicalTransformerPolicy):
         self, *args: Any, target_return: float = 0.0, return_scale: float = 1.0, tokens_per_step: int = 3, **kwargs: Any
     ) -> None:
         self.target_return, self.return_scale = target_return, return_scale
-        super().__init__(*args, **dict(kwargs, tokens_per_step=tokens_per_step))
+        kwargs["tokens_per_step"] = tokens_per_step
+        super().__init__(*args, **kwargs)
         self._arch.update(target_return=target_return, return_scale=return_scale)
 
     def make_high_level(self) -> HighLevelPolicy:

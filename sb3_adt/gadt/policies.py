@@ -83,7 +83,8 @@ class GADTPolicy(HierarchicalTransformerPolicy):
         self.robot_keys = tuple(key for key in state_keys if key != "desired_goal")
         self.observation_dim = state_space_dim(observation_space, self.robot_keys)
         self.goal_dim = spaces.flatdim(cast(spaces.Dict, observation_space)["desired_goal"])  # checked above
-        super().__init__(observation_space, *args, **dict(kwargs, state_keys=state_keys))
+        kwargs["state_keys"] = state_keys
+        super().__init__(observation_space, *args, **kwargs)
         self.register_buffer("goal_mean", th.zeros(self.goal_dim))
         self.register_buffer("goal_std", th.ones(self.goal_dim))
         self._arch.update(prompt_space=prompt_space, prompt=prompt)

@@ -103,3 +103,26 @@ def test_a_model_without_timestep_embedding_saves_loads_and_exports_as_one(tmp_p
     onnx = OnnxPolicy(loaded.export_onnx(tmp_path / "m.onnx"))
     c, _ = onnx.predict(obs, episode_start=np.ones(1, dtype=bool), deterministic=True)
     np.testing.assert_allclose(c, b, atol=1e-5)
+
+
+def test_steps_past_the_data_are_clamped_onto_a_row_the_data_trains(pendulum_dataset):
+    # The table has one row per timestep of the data; a later evaluation step reads the last of them, and that
+    # row gets a gradient from the segments that reach the longest episode's end (an extra row would get none).
+    from sb3_adt import DT
+    from sb3_adt.common.datasets import OfflineData
+
+    data = OfflineData.from_minari(pendulum_dataset)
+    model = DT(dataset=data, context_len=4, batch_size=256, seed=0, segment_anchor="end",
+               policy_kwargs=dict(d_model=16, n_layers=1)).learn(1)  # fmt: skip
+    table = model.policy.transformer.embed_timestep.weight
+    assert table.shape[0] == int(data.timesteps.max()) + 1 == int(data.episode_lengths.max())
+    # One step on segments that end at each episode's last step: the clamped row must receive a gradient.
+    sampler = model._segment_sampler
+    batch = sampler.sample(2048)
+    last = int(data.timesteps.max())
+    assert (batch.timesteps == last).any()
+    model.policy.optimizer.zero_grad()
+    pred = model.policy.transformer(batch.prompts, batch.states, batch.actions, batch.timesteps)
+    (pred - batch.actions).pow(2).mul(batch.masks[..., None]).sum().backward()
+    clamped = th.tensor([[last + 50]]).clamp(0, model.policy.transformer.max_timestep - 1)
+    assert float(table.grad[int(clamped)].abs().sum()) > 0

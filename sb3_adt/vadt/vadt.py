@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import minari
 import numpy as np
@@ -25,14 +25,19 @@ class VADT(OfflineAlgorithm):
     An embedded IQL critic is pretrained on the dataset; its in-sample optimal value ``V(s)`` (times
     ``value_prompt_scale``) is the prompt of every timestep, and the transformer is trained by advantage-weighted
     regression with weights ``min(exp(beta * (Q(s, a) - V(s))), 100)``. The advantage uses the unscaled values,
-    as the paper's equation (3) has it (the authors' code multiplies them by the prompt scale first, which with
-    MuJoCo's scale 0.001 shrinks every advantage towards 0 and so makes every weight about 1).
+    as the paper's equation (3) has it. The authors' code multiplies Q and V by its ``reward_scale`` before
+    taking the advantage, but its released MuJoCo configs set that scale to 1.0 (not the paper's 0.001), so its
+    advantages are unscaled too; the same configs train at batch 4096 and learning rate 8e-4 for 100k steps
+    (the V-ADT docs page lists them beside the paper's).
 
     Paper: "Rethinking Decision Transformer via Hierarchical Reinforcement Learning" (Ma et al., ICML 2024).
 
     :param policy: the policy model (``"TransformerPolicy"``)
     :param dataset: a Minari dataset id, a ``MinariDataset`` or an ``OfflineData``
     :param env: optional evaluation env
+    :param learning_rate: transformer learning rate (AdamW)
+    :param batch_size: transformer minibatch size (segments)
+    :param context_len: K, timesteps per segment
     :param beta: inverse temperature 1/alpha of the low-level AWR loss (paper: 3.0 for MuJoCo and Kitchen;
         1.0, 3.0, 6.0, 6.0, 6.0, 15.0 for antmaze umaze, umaze-diverse, medium-diverse, medium-play,
         large-diverse, large-play)
@@ -50,7 +55,24 @@ class VADT(OfflineAlgorithm):
     :param critic_learning_rate: Adam learning rate of the critic
     :param critic_polyak: target update rate of the critic
     :param critic_net_arch: hidden layers of V and Q
-    :param kwargs: see :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`
+    :param warmup_steps: linear learning-rate warm-up of the transformer, capped at a tenth of each ``learn``'s run
+    :param max_grad_norm: gradient clipping of the transformer
+    :param bf16: bfloat16 autocast of the training forward passes: ``True``, ``False`` or ``"auto"``
+    :param critic_steps: gradient steps of the critic pretraining (the paper's 1M; ``learn`` warns when they
+        dwarf its ``total_timesteps``)
+    :param critic_batch_size: critic minibatch size (transitions)
+    :param reward_scale: critic rewards are ``reward * reward_scale + reward_shift``
+    :param reward_shift: see ``reward_scale`` (e.g. -1 for AntMaze)
+    :param segment_anchor: ``"start"`` or ``"end"``: whether the step drawn uniformly starts or ends a segment
+    :param download: download a dataset id that is not present locally
+    :param tensorboard_log: the log location for tensorboard (if None, no logging)
+    :param policy_kwargs: additional arguments for the policy on creation
+    :param verbose: 0 no output, 1 info, 2 debug
+    :param seed: seed for the pseudo random generators
+    :param device: device (cpu, cuda, ...)
+    :param _init_setup_model: whether or not to build the network at the creation of the instance
+
+    The shared arguments are described at length in :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`.
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -80,8 +102,21 @@ class VADT(OfflineAlgorithm):
         critic_learning_rate: float = 3e-4,
         critic_polyak: float = 0.005,
         critic_net_arch: list[int] | None = None,
+        warmup_steps: int = 10_000,
+        max_grad_norm: float = 0.25,
+        bf16: bool | Literal["auto"] = False,
+        critic_steps: int = 1_000_000,
+        critic_batch_size: int = 256,
+        reward_scale: float = 1.0,
+        reward_shift: float = 0.0,
+        segment_anchor: Literal["start", "end"] = "start",
+        download: bool = False,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
         _init_setup_model: bool = True,
-        **kwargs: Any,
     ) -> None:
         check_choice("low_level_loss", low_level_loss, ("awr", "regression"))
         check_choice("train_prompt", train_prompt, ("v", "q"))
@@ -109,8 +144,12 @@ class VADT(OfflineAlgorithm):
         self.critic_polyak = critic_polyak
         self.critic_net_arch = critic_net_arch
         super().__init__(
-            policy, dataset, env, learning_rate, batch_size, context_len, _init_setup_model=False, **kwargs
-        )
+            policy, dataset, env, learning_rate, batch_size, context_len, warmup_steps=warmup_steps,
+            max_grad_norm=max_grad_norm, bf16=bf16, critic_steps=critic_steps, critic_batch_size=critic_batch_size,
+            reward_scale=reward_scale, reward_shift=reward_shift, segment_anchor=segment_anchor, download=download,
+            tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs, verbose=verbose, seed=seed, device=device,
+            _init_setup_model=False,
+        )  # fmt: skip
         if _init_setup_model:
             self._setup_model()
 

@@ -12,7 +12,7 @@ BENCH_ARGS ?=
 # Kitchen's env needs mujoco < 3.12 (the `kitchen` extra): its tests also run in a venv of their own.
 KITCHEN_VENV ?= .venv-kitchen
 
-.PHONY: install demo test test-slow test-kitchen lint typecheck docs wheel-smoke bench bench-deps clean
+.PHONY: install demo test test-slow test-kitchen test-peers lint typecheck docs wheel-smoke bench bench-deps clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -69,6 +69,12 @@ bench-deps: install
 	$(PY) -m pip install --quiet -r benchmarks/cpu_suite_versions.txt
 	$(PY) -m pip install --quiet --no-deps d3rlpy==2.8.1
 	$(PY) -m pip install --quiet gym structlog colorama dataclasses-json scikit-learn
+
+# The tests of the d3rlpy peers (they skip without d3rlpy): the same rows, reward map, evaluation steps and budget.
+# --no-deps above leaves torch and the pinned versions as they are, so these run in the main venv.
+test-peers: bench-deps
+	$(PY) -c "from sb3_adt.benchmark.peers import import_d3rlpy; import_d3rlpy()"  # fail here rather than skip
+	$(PY) -m pytest -q -k "peer or d3rlpy" tests/test_peers.py tests/test_benchmark_resume.py tests/test_bench_training.py
 
 clean:
 	rm -rf $(VENV) $(KITCHEN_VENV) *.egg-info build dist docs/_build

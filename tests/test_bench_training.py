@@ -14,11 +14,16 @@ SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_training.py
 TINY = [
     "--quick", "--d-model", "16", "--n-layers", "1", "--context-len", "4", "--batch-size", "8",
     "--critic-batch-size", "16", "--critic-net-arch", "16", "--hiql-batch-size", "16", "--hiql-net-arch", "16",
-    "--dataset-steps", "3000", "--flatten-steps", "3000", "--predict-calls", "5",
+    "--dataset-steps", "3000", "--flatten-steps", "3000", "--predict-calls", "5", "--skip-compile",
 ]  # fmt: skip
 ROWS = {
     "sb3_adt V-ADT actor step, fp32 (train_step)",
     "sb3_adt V-ADT actor step, bf16=True",
+    "sb3_adt V-ADT actor step, compile=True",
+    "sb3_adt V-ADT actor step, compile=True, bf16=True",
+    "sb3_adt IQL critic update, compile=True",
+    "sb3_adt HIQL critic update, compile=True",
+    "sb3_adt HIQL critic update, compile=True, bf16=True",
     "reference CORL-style DT step (nn.MultiheadAttention, 3 tokens)",
     "d3rlpy DecisionTransformer update",
     "reference CORL-style DT step, vs the bf16 actor",
@@ -88,6 +93,27 @@ def test_reference_dt_right_padding_stays_finite_and_invisible(bench):
     assert th.allclose(out[:, :2], moved[:, :2], atol=1e-6)
 
 
+def test_verdicts_follow_their_rules_on_made_up_timings(bench):
+    """The pass/fail rules themselves: a speedup at or above its target passes, a time at or above its limit fails."""
+    slow, fast = bench.Figure("slow", 9.0, "ms"), bench.Figure("fast", 3.0, "ms")
+    row = bench.Figure("row", 3.0, "ms")
+    bench.speedup(row, slow, fast, 3.0, ">= 3x")
+    assert (row.ratio, row.passed, row.target) == (3.0, True, ">= 3x")
+    bench.speedup(row, slow, bench.Figure("fast", 3.1, "ms"), 3.0, ">= 3x")
+    assert row.ratio == pytest.approx(9.0 / 3.1) and row.passed is False
+    # A reference that was not measured gives no verdict, and says why.
+    missing = bench.Figure("row", 3.0, "ms")
+    bench.speedup(missing, bench.Figure("d3rlpy", None, "ms", note="d3rlpy not installed"), fast, 2.0, ">= 2x")
+    assert (missing.ratio, missing.passed, missing.note) == (None, None, "d3rlpy not installed")
+    quick, limit, late = bench.Figure("a", 0.99, "ms"), bench.Figure("b", 1.0, "ms"), bench.Figure("c", 1.5, "ms")
+    for figure in (quick, limit, late):
+        bench.below(figure, 1.0)
+    assert [quick.passed, limit.passed, late.passed] == [True, False, False]
+    assert late.ratio == pytest.approx(1.5) and late.target == "< 1 ms"
+    table = bench.format_table([quick, late, missing]).splitlines()
+    assert table[2].endswith("pass") and table[3].endswith("FAIL") and table[4].endswith("d3rlpy not installed")
+
+
 def test_tiny_run_without_d3rlpy_reports_every_figure(bench, tmp_path, monkeypatch, capsys):
     # A None entry makes `import d3rlpy` fail as on a machine without it.
     monkeypatch.setitem(sys.modules, "d3rlpy", None)
@@ -100,6 +126,8 @@ def test_tiny_run_without_d3rlpy_reports_every_figure(bench, tmp_path, monkeypat
     for name, figure in figures.items():
         if name.startswith("d3rlpy"):
             assert figure["value"] is None and figure["note"] == "d3rlpy not installed"
+        elif "compile=True" in name:
+            assert figure["value"] is None and figure["note"] == "compile skipped (--skip-compile)"
         else:
             assert figure["value"] > 0, name
     # Comparisons with d3rlpy are not judged without it; those with the CORL-style reference are.
@@ -109,6 +137,20 @@ def test_tiny_run_without_d3rlpy_reports_every_figure(bench, tmp_path, monkeypat
     assert figures["segment sampler, per batch"]["ratio_unit"] == "% of actor step"
     assert figures["sb3_adt HIQL critic update, bf16=True"]["ratio_unit"] == "x fp32"
     assert "d3rlpy not installed" in printed and "pass/fail" in printed
+    # Every verdict follows its rule from the run's own timings.
+    actor = figures["sb3_adt V-ADT actor step, fp32 (train_step)"]["value"]
+    bf16 = figures["sb3_adt V-ADT actor step, bf16=True"]["value"]
+    corl = figures["reference CORL-style DT step (nn.MultiheadAttention, 3 tokens)"]
+    assert corl["ratio"] == pytest.approx(corl["value"] / actor) and corl["passed"] == (corl["ratio"] >= 3.0)
+    against_bf16 = figures["reference CORL-style DT step, vs the bf16 actor"]
+    assert against_bf16["ratio"] == pytest.approx(corl["value"] / bf16)
+    assert against_bf16["passed"] == (against_bf16["ratio"] >= 3.0)
+    sampler = figures["segment sampler, per batch"]
+    assert sampler["ratio"] == pytest.approx(100 * sampler["value"] / actor)
+    assert sampler["passed"] == (sampler["ratio"] < 2.0)
+    for name, limit in [("predict, 1 env, full context", 1.0), ("predict, 16 envs, full context", 3.0),
+                        ("flatten 3,000-step Minari dataset (OfflineData.from_minari)", 5.0)]:  # fmt: skip
+        assert figures[name]["passed"] == (figures[name]["value"] < limit), name
     assert report["machine"]["torch"] == th.__version__
     assert report["config"]["hiql_net_arch"] == [16]
 

@@ -42,7 +42,12 @@ def test_iql_recovers_chain_values():
     with th.no_grad():
         v = critic.value(th.as_tensor(eye)).numpy()
         adv = critic.advantage(th.as_tensor(states2), th.as_tensor(actions)).numpy()
-    np.testing.assert_allclose(v, gamma ** np.arange(n - 1, -1, -1), atol=0.08)
+    # The expectile of the two equally sampled actions' values (a good, b = gamma V(i) staying) is tau a + (1-tau) b,
+    # so V(i) = c (c gamma)^(4 - i) with c = tau / (1 - (1 - tau) gamma): a little below gamma^(4 - i).
+    c = 0.95 / (1 - 0.05 * gamma)
+    expected = c * (c * gamma) ** np.arange(n - 1, -1, -1)
+    # Neighbouring values are at least 0.07 apart, so an error within 0.02 tells every state from its neighbours.
+    np.testing.assert_allclose(v, expected, atol=0.02)
     assert np.all(adv[:n] > adv[n:])
 
 

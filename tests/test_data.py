@@ -68,9 +68,11 @@ def test_discrete_actions_are_refused(minari_root):
 
 def test_normalization_is_shared_and_saved(pendulum_dataset):
     model = VADT(dataset="test/pendulum-mixed-v0", policy_kwargs=dict(d_model=16, n_layers=1))
-    mean, std = OfflineData.from_minari(pendulum_dataset).state_stats()
-    np.testing.assert_allclose(model.policy.state_mean.numpy(), mean)
-    np.testing.assert_allclose(model.policy.state_std.numpy(), std)
+    # Computed from Minari's own episodes, not from state_stats(): every observation that precedes an action, and
+    # the documented epsilon of 1e-3 added to the std.
+    states = np.concatenate([ep.observations[:-1] for ep in pendulum_dataset.iterate_episodes()]).astype(np.float64)
+    np.testing.assert_allclose(model.policy.state_mean.numpy(), states.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(model.policy.state_std.numpy(), states.std(0) + 1e-3, rtol=1e-5, atol=1e-6)
     assert "state_mean" in model.policy.state_dict()
 
 

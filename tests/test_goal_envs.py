@@ -75,8 +75,10 @@ def test_every_network_sees_the_ants_position(antmaze, algorithm):
             goal = policy.normalize_goal(obs[0]["desired_goal"].float())
             values = [policy.critic.value(policy.normalize_observation(r), goal) for r in robot]
         else:
-            values = [th.zeros(1), th.ones(1)]  # DT has no critic
-    assert (values[0] - values[1]).abs().max() > 1e-5, "the critic ignores the ant's position"
+            # DT has no critic: its one network is the transformer, and its state token must carry the position.
+            assert getattr(policy, "critic", None) is None
+            values = [policy.obs_to_state(o) for o in obs]
+    assert (values[0] - values[1]).abs().max() > 1e-5, "the critic (DT: the state token) ignores the ant's position"
 
 
 def test_gadt_subgoals_are_whole_robot_states_and_the_low_level_sees_no_goal(antmaze):
@@ -155,6 +157,40 @@ def test_kitchen_learn_predict_save_load(kitchen, algorithm, tmp_path):
     model.save(tmp_path / "kitchen.zip")
     loaded = algorithm.load(tmp_path / "kitchen.zip")
     np.testing.assert_array_equal(loaded.predict(obs)[0], actions)
+
+
+def nested_goals(space, flat):
+    """Kitchen's raw observation (a Box per task under each goal key) from the flat arrays, in the env's key order."""
+    from gymnasium import spaces
+
+    nested, sizes = {}, {key: [int(np.prod(leaf.shape)) for leaf in part.spaces.values()]
+                         for key, part in space.spaces.items() if isinstance(part, spaces.Dict)}  # fmt: skip
+    for key, value in flat.items():
+        if key not in sizes:
+            nested[key] = value
+            continue
+        pieces = np.split(value, np.cumsum(sizes[key])[:-1], axis=-1)
+        # Reversed: the dict's own order must not matter, only its keys (gymnasium flattens them sorted).
+        nested[key] = dict(reversed(list(zip(space[key].spaces, pieces, strict=True))))
+    return nested
+
+
+@pytest.mark.parametrize("algorithm", [VADT, HIQL], ids=lambda a: a.__name__)
+def test_predict_flattens_kitchens_nested_goal_dicts_as_the_dataset(kitchen, algorithm):
+    """FrankaKitchen-v1's raw observations (nested goal dicts) failed inside numpy's float()."""
+    model = tiny(algorithm, kitchen).learn(2, log_interval=None)
+    data = OfflineData.from_minari(kitchen)
+    flat = {key: data.parts[key][:3] for key in ("observation", "achieved_goal", "desired_goal")}
+    raw = nested_goals(kitchen.observation_space, flat)
+    assert isinstance(raw["desired_goal"], dict) and len(raw["desired_goal"]) == 4
+    starts = np.ones(3, dtype=bool)
+    actions = model.predict(flat, episode_start=starts)[0]
+    np.testing.assert_array_equal(model.predict(raw, episode_start=starts)[0], actions)
+    one = nested_goals(kitchen.observation_space, {key: value[0] for key, value in flat.items()})
+    np.testing.assert_allclose(model.predict(one, episode_start=starts[:1])[0], actions[0], rtol=0, atol=1e-6)
+    raw["desired_goal"].popitem()  # a task missing: not the dataset's structure
+    with pytest.raises(ValueError, match=r"observation\['desired_goal'\].*FlattenGoalDict"):
+        model.predict(raw, episode_start=starts)
 
 
 @pytest.mark.skipif(kitchen_env_works(), reason="FrankaKitchen-v1 works here: the evaluation test runs instead")

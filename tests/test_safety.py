@@ -98,32 +98,48 @@ def _dotted(func: ast.expr) -> str:
     return ".".join(reversed(parts))
 
 
+def unsafe_calls(source: str, filename: str) -> list[str]:
+    """The unsafe calls of one source file, as ``filename:line name`` and what is wrong."""
+    problems = []
+    for call in _calls(ast.parse(source, filename)):
+        name = _dotted(call.func)
+        where = f"{filename}:{call.lineno} {name}"
+        keywords = {k.arg: k.value for k in call.keywords}
+        if name in ("th.load", "torch.load"):
+            flag = keywords.get("weights_only")
+            if not (isinstance(flag, ast.Constant) and flag.value is True):
+                problems.append(f"{where} without weights_only=True")
+        elif name in ("yaml.load", "yaml.unsafe_load", "yaml.full_load", "yaml.load_all"):
+            problems.append(f"{where}: use yaml.safe_load")
+        elif name in ("eval", "exec", "compile", "__import__", "pickle.load", "pickle.loads", "cloudpickle.loads"):
+            problems.append(where)
+        elif name in ("np.load", "numpy.load") and "allow_pickle" in keywords:
+            problems.append(f"{where} with allow_pickle")
+    return problems
+
+
 def test_package_source_has_no_unsafe_loads_or_eval():
     assert len(SOURCES) > 30
-    problems = []
-    for path in SOURCES:
-        for call in _calls(ast.parse(path.read_text(), str(path))):
-            name = _dotted(call.func)
-            where = f"{path.relative_to(PACKAGE.parent)}:{call.lineno} {name}"
-            keywords = {k.arg: k.value for k in call.keywords}
-            if name in ("th.load", "torch.load"):
-                flag = keywords.get("weights_only")
-                if not (isinstance(flag, ast.Constant) and flag.value is True):
-                    problems.append(f"{where} without weights_only=True")
-            elif name in ("yaml.load", "yaml.unsafe_load", "yaml.full_load", "yaml.load_all"):
-                problems.append(f"{where}: use yaml.safe_load")
-            elif name in ("eval", "exec", "compile", "__import__", "pickle.load", "pickle.loads", "cloudpickle.loads"):
-                problems.append(where)
-            elif name in ("np.load", "numpy.load") and "allow_pickle" in keywords:
-                problems.append(f"{where} with allow_pickle")
+    problems = [p for path in SOURCES for p in unsafe_calls(path.read_text(), str(path.relative_to(PACKAGE.parent)))]
     assert not problems, problems
 
 
-def test_the_checker_catches_each_pattern():
-    # The source check above must be able to fail: each bad pattern is found in a sample.
-    sample = "import torch as th\nth.load('x')\nyaml.load(s)\neval(text)\nth.load('y', weights_only=True)\n"
-    names = [_dotted(call.func) for call in _calls(ast.parse(sample))]
-    assert names == ["th.load", "yaml.load", "eval", "th.load"]
+def test_the_checker_flags_every_bad_pattern_and_passes_safe_code():
+    # The source check above must be able to fail: the checker itself runs on a bad sample, one pattern a line.
+    bad = (
+        "import torch as th\nth.load('x')\ntorch.load('x', weights_only=False)\nyaml.load(s)\neval(text)\n"
+        "np.load('a.npy', allow_pickle=True)\npickle.loads(b)\n"
+    )
+    assert unsafe_calls(bad, "bad.py") == [
+        "bad.py:2 th.load without weights_only=True",
+        "bad.py:3 torch.load without weights_only=True",
+        "bad.py:4 yaml.load: use yaml.safe_load",
+        "bad.py:5 eval",
+        "bad.py:6 np.load with allow_pickle",
+        "bad.py:7 pickle.loads",
+    ]
+    safe = "th.load('y', weights_only=True)\nyaml.safe_load(s)\nnp.load('a.npy')\nmodel.eval()\n"
+    assert unsafe_calls(safe, "safe.py") == []
 
 
 def test_stable_baselines3_loads_weights_with_weights_only():

@@ -1,8 +1,13 @@
 """
 The outside peers of the benchmark: d3rlpy's IQL and DecisionTransformer trained on the same flattened data as
-sb3_adt's algorithms, with the same budget and architecture, and evaluated by the same function on the same
-episodes (env spec, seeds, number). They show whether sb3_adt's IQL and DT baselines are as strong as a well-known
-library's on identical data.
+sb3_adt's algorithms, with the same architecture, and evaluated by the same function on the same episodes (env spec,
+seeds, number) as many times as sb3_adt's runs. They show whether sb3_adt's IQL and DT baselines are as strong as a
+well-known library's on identical data.
+
+The budgets: d3rlpy's DT gets sb3_adt's DT budget (``steps`` at ``batch_size``). d3rlpy's IQL does not get sb3_adt's
+IQL budget: it trains critic and actor together, so its actor gets the ``critic_steps`` updates at
+``critic_batch_size`` of the critic (the cpu suite: 20k at 256), where sb3_adt's IQL actor gets ``steps`` at
+``batch_size`` after its critic (3k at 64). Compare it with sb3_adt's IQL at that actor budget, not the suite's.
 
 d3rlpy is optional (``make bench-deps``); without it these runs fail with an error that says how to install it.
 """
@@ -86,6 +91,17 @@ class D3rlpyPolicy:
         return self.wrapper.predict(observation[0], reward)[None], None
 
 
+def evaluation_steps(total_steps: int, n_evaluations: int) -> list[int]:
+    """
+    The steps after which a peer is evaluated: ``n_evaluations`` evenly spread, the last at ``total_steps``, as
+    sb3_adt's runs are (every ``eval_freq`` of ``steps``). The same number of evaluations matters beyond the curve:
+    the evaluation env is seeded once per run, so the k-th evaluation of the peer meets the same reset states as
+    the k-th of sb3_adt's run only if neither evaluated more often before it.
+    """
+    n = max(1, min(n_evaluations, total_steps))
+    return [round(total_steps * k / n) for k in range(1, n + 1)]
+
+
 def _fit_and_evaluate(
     d3rlpy: Any,
     algo: Any,
@@ -97,7 +113,7 @@ def _fit_and_evaluate(
     checkpoint: PeerCheckpoint | None = None,
 ) -> tuple[list[int], list[list[float]]]:
     """
-    Fit in ``n_evaluations`` equal chunks, evaluating after each; returns the steps and the episode returns. With a
+    Fit up to each of :func:`evaluation_steps`, evaluating there; returns the steps and the episode returns. With a
     checkpoint, each evaluation but the last is saved, and a saved run goes on from its last evaluation.
     """
     steps: list[int] = []
@@ -105,10 +121,9 @@ def _fit_and_evaluate(
     resumed = None if checkpoint is None else checkpoint.load()
     if resumed is not None:
         algo, steps, returns = resumed
-    chunk = max(1, total_steps // n_evaluations)
     done = steps[-1] if steps else 0
-    while done < total_steps:
-        n = min(chunk, total_steps - done)
+    for target in evaluation_steps(total_steps, n_evaluations)[len(steps) :]:
+        n = target - done
         algo.fit(dataset, n_steps=n, n_steps_per_epoch=n, show_progress=False, save_interval=10**9,
                  logger_adapter=d3rlpy.logging.NoopAdapterFactory())  # fmt: skip
         done += n
@@ -128,8 +143,9 @@ def train_d3rlpy_iql(
     checkpoint: PeerCheckpoint | None = None,
 ) -> tuple[list[int], list[list[float]]]:
     """
-    d3rlpy's IQL: ``critic_steps`` joint updates (its critic and actor learn together) at the critic batch size,
-    hidden layers of the suite's MLP, the dataset's expectile, beta and IQL's return-based reward normalization
+    d3rlpy's IQL: ``critic_steps`` joint updates (its critic and actor learn together) at the critic batch size, so
+    its actor's budget is the critic's, not sb3_adt's IQL actor's ``steps`` at ``batch_size``; hidden layers of the
+    suite's MLP, the dataset's expectile, beta and IQL's return-based reward normalization
     (when the suite's dataset uses it), states standardized.
 
     :param data: the flattened dataset

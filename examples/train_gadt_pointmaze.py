@@ -1,8 +1,12 @@
 """
 Train G-ADT on a PointMaze UMaze dataset made locally, evaluate it on 4 envs, save it, reload it.
 
-    python examples/train_gadt_pointmaze.py                    # a few minutes on one CPU thread
+    python examples/train_gadt_pointmaze.py                    # about 6.5 min on one thread of a busy 2-core CPU
     python examples/train_gadt_pointmaze.py --paper            # HIQL's 3 x 512 critic, 1M / 100k steps (GPU)
+
+Measured with the defaults, the dataset made on the way (100k steps), on a 2-core CPU with other training
+beside it; with the dataset already made it is shorter. The --paper budget is days on a CPU (an estimate from
+the critic speeds in RESULTS.md, not measured).
 
 The dataset goes to Minari's storage (``MINARI_DATASETS_PATH``, default ``~/.minari/datasets``) and is reused
 by later runs.

@@ -1,5 +1,5 @@
 """
-Pictures of what a trained model does (matplotlib, an optional dependency of the ``extra`` install):
+Pictures of what a trained model does (matplotlib, the ``plots`` extra):
 
 - :func:`plot_subgoals`: a G-ADT (or HIQL) rollout drawn on its maze, with the subgoals its high-level policy
   proposed along the way (the paper's appendix figure);
@@ -29,7 +29,7 @@ def _pyplot() -> Any:
     try:
         import matplotlib
     except ImportError as error:
-        raise ImportError("sb3_adt.plots needs matplotlib: pip install matplotlib (or sb3_adt's `extra`).") from error
+        raise ImportError("sb3_adt.plots needs matplotlib: pip install 'sb3_adt[plots]'.") from error
     if not os.environ.get("MPLBACKEND"):
         matplotlib.use("Agg")  # files, not windows: the pictures are written, and servers have no display
     import matplotlib.pyplot as plt

@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch as th
 
 from sb3_adt.benchmark.report import diagnostics_table, markdown_table
 from sb3_adt.benchmark.runner import RunResult, build_kwargs
@@ -55,6 +56,30 @@ def test_diagnostics_table_marks_a_number_without_rows_instead_of_printing_nan()
     assert rows["| hopper"] == "| hopper | vadt | 0.80 | -2.50 | 12.00 | 0.030 | 0.0100 | - | 0.100 |"
 
 
+def test_the_results_page_keeps_its_findings_right_after_the_title(tmp_path):
+    from sb3_adt.benchmark.report import FINDINGS_END, FINDINGS_START, NOTES_MARKER, write_results_page
+
+    # The grid's report files, written by the report's own functions from two runs.
+    out = tmp_path / "out"
+    out.mkdir()
+    results = [RunResult("vadt", "stitch", "x", s, final_normalized=v, final_return=v) for s, v in enumerate([80, 90])]
+    (out / "table.md").write_text(markdown_table(results, "smoke"))
+    (out / "table_evaluations.md").write_text(markdown_table(results, "smoke", over_evaluations=True))
+    (out / "diagnostics.md").write_text(diagnostics_table(results))
+    page = tmp_path / "RESULTS.md"
+    write_results_page(out, page, "smoke", "python -m sb3_adt.benchmark --suite smoke")
+    assert FINDINGS_START not in page.read_text()  # a new page has no findings to keep
+    findings = f"{FINDINGS_START}\n## What the results say\n\nV-ADT leads on stitch.\n{FINDINGS_END}"
+    title, rest = page.read_text().split("\n", 1)
+    page.write_text(f"{title}\n\n{findings}\n{rest}\nWhy: the value prompt.\n")
+    for _ in range(2):  # a regeneration keeps them, and does not copy them twice
+        write_results_page(out, page, "smoke", "python -m sb3_adt.benchmark --suite smoke")
+        text = page.read_text()
+        assert text.startswith(f"# Results: the `smoke` suite\n\n{findings}\n")
+        assert text.count(FINDINGS_START) == 1 and text.index(findings) < text.index("## Scores") < text.index("85.0")
+        assert text.split(NOTES_MARKER, 1)[1].strip() == "Why: the value prompt."
+
+
 def test_smoke_suite_writes_table_plots_and_results(tmp_path):
     out = tmp_path / "out"
     env = {**os.environ, "SB3_ADT_TEST_THREADS": "1", "RAY_DEDUP_LOGS": "0"}
@@ -73,6 +98,10 @@ def test_smoke_suite_writes_table_plots_and_results(tmp_path):
         assert r["error"] is None and r["final_normalized"] is not None
         assert r["steps"][-1] == suite.steps and len(r["steps"]) == suite.steps // suite.eval_freq
         assert (out / "runs" / r["algorithm"] / r["dataset"] / "seed_0" / "progress.csv").is_file()
+        kept = json.loads((out / "runs" / r["algorithm"] / r["dataset"] / "seed_0" / "result.json").read_text())
+        # The kept file says when and on what it was made, since the results page no longer does.
+        assert kept["provenance"]["versions"]["torch"] == th.__version__
+        assert kept["provenance"]["cpu"] and kept["provenance"]["date"][:4].isdigit()
     table = (out / "table.md").read_text()
     assert all(f"| {d} |" in table for d in suite.datasets)
     assert "[benchmark] 6/6" in proc.stdout + proc.stderr  # progress lines

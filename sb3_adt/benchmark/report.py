@@ -48,13 +48,14 @@ def write_report(
 ) -> None:
     """
     Fill the normalized scores, then write ``results.json``, ``results.csv``, ``curves.csv``, ``table.md``,
-    ``diagnostics.md`` and ``learning_curves.png`` under ``out``.
+    ``diagnostics.md`` and ``learning_curves.png`` under ``out`` (the PNG only with matplotlib, the ``plots``
+    extra).
 
     :param results: the runs' :class:`~sb3_adt.benchmark.training.RunResult`
     :param out: output folder
     :param suite: suite name, for the titles
     :param suite_spec: the :class:`~sb3_adt.benchmark.suites.Suite` (for the paper's numbers), or None
-    :param wall_time: wall time of this sitting, for the table's footer
+    :param wall_time: wall time of this invocation of the runner, for the table's footer
     :param missing: the (algorithm, dataset, seed) of the grid without a result yet
     """
     out = Path(out)
@@ -86,7 +87,9 @@ def write_report(
     (out / "table.md").write_text(markdown_table(results, suite, wall_time, missing=missing, paper=paper))
     (out / "table_evaluations.md").write_text(markdown_table(results, suite, missing=missing, over_evaluations=True))
     (out / "diagnostics.md").write_text(diagnostics_table(results))
-    plot_curves(results, out / "learning_curves.png", suite)
+    # Without matplotlib the tables above are the report; the runner said so before its first run.
+    if plotting_available():
+        plot_curves(results, out / "learning_curves.png", suite)
 
 
 def markdown_table(
@@ -161,7 +164,7 @@ def markdown_table(
     if results:
         hours = sum(r.wall_time_s for r in results) / 3600
         footer = f"{len(results)} run(s) with a result, {hours:.1f} h of run time in all"
-        lines += ["", footer + ("." if wall_time is None else f"; this sitting took {wall_time:.0f} s.")]
+        lines += ["", footer + ("." if wall_time is None else f"; this invocation took {wall_time:.0f} s.")]
     return "\n".join(lines) + "\n"
 
 
@@ -210,6 +213,22 @@ def diagnostics_table(results: list[Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: What the benchmark says when matplotlib is missing, before its first run.
+PLOTS_MISSING = (
+    "[benchmark] matplotlib is not installed: the tables and results are written without learning_curves.png "
+    "(pip install 'sb3_adt[plots]' draws it)"
+)
+
+
+def plotting_available() -> bool:
+    """Whether matplotlib imports, so that the report can draw ``learning_curves.png`` (the ``plots`` extra)."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def plot_curves(results: list[Any], path: Path, suite: str) -> None:
     """One panel per dataset, one curve per algorithm: :func:`sb3_adt.plots.plot_learning_curves`."""
     import matplotlib.pyplot as plt
@@ -230,7 +249,9 @@ def write_results_page(out: Path, page: Path, suite: str, command: str) -> None:
     :param suite: suite name
     :param command: the command that produced (and continues) the grid
 
-    Everything after the line ``<!-- notes -->`` in an existing page (the analysis written by hand) is kept.
+    Two parts of an existing page are written by hand and kept: the findings between ``<!-- findings -->`` and
+    ``<!-- /findings -->`` (placed right after the title, so that the page opens with what the results say), and
+    everything after the line ``<!-- notes -->`` (the analysis).
     """
     import datetime
     import os
@@ -240,8 +261,10 @@ def write_results_page(out: Path, page: Path, suite: str, command: str) -> None:
 
     out, page = Path(out), Path(page)
     figure = page.parent / "docs" / "results" / f"{suite}_learning_curves.png"
-    figure.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(out / "learning_curves.png", figure)
+    drawn = plotting_available() and (out / "learning_curves.png").is_file()
+    if drawn:
+        figure.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(out / "learning_curves.png", figure)
     versions = []
     for package in ("sb3_adt", "torch", "stable_baselines3", "gymnasium", "gymnasium_robotics", "mujoco", "minari",
                     "d3rlpy"):  # fmt: skip
@@ -250,8 +273,15 @@ def write_results_page(out: Path, page: Path, suite: str, command: str) -> None:
         except PackageNotFoundError:
             versions.append(f"{package} (not installed)")
     cpu = platform.processor() or platform.machine()
+    # Only above the notes, so that a marker quoted in the notes is not copied up.
+    above_notes = page.read_text().partition(NOTES_MARKER)[0] if page.exists() else ""
+    kept = above_notes.partition(FINDINGS_START)[2]
+    findings = [FINDINGS_START + kept.partition(FINDINGS_END)[0] + FINDINGS_END, ""] if FINDINGS_END in kept else []
     text = [
         f"# Results: the `{suite}` suite",
+        "",
+        *findings,
+        "## How the grid was run",
         "",
         f"- Command: `{command}` (rerun it to continue the grid: finished runs are skipped)",
         f"- Date: {datetime.date.today().isoformat()}",
@@ -274,7 +304,9 @@ def write_results_page(out: Path, page: Path, suite: str, command: str) -> None:
         (out / "diagnostics.md").read_text(),
         "## Learning curves",
         "",
-        f"![learning curves]({figure.relative_to(page.parent).as_posix()})",
+        f"![learning curves]({figure.relative_to(page.parent).as_posix()})"
+        if drawn
+        else "Not drawn: matplotlib was not installed (pip install 'sb3_adt[plots]' draws them).",
         "",
     ]
     notes = NOTES_MARKER + "\n"
@@ -285,3 +317,5 @@ def write_results_page(out: Path, page: Path, suite: str, command: str) -> None:
 
 #: The line of a results page after which the text written by hand survives a regeneration.
 NOTES_MARKER = "<!-- notes -->"
+#: The lines between which a results page's findings, written by hand, survive a regeneration.
+FINDINGS_START, FINDINGS_END = "<!-- findings -->", "<!-- /findings -->"

@@ -14,13 +14,14 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
 
 from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, algorithm_applies, load_offline_data
-from sb3_adt.benchmark.training import RunResult, build_kwargs, train_and_evaluate
+from sb3_adt.benchmark.training import RunResult, build_kwargs, run_provenance, train_and_evaluate
 
 __all__ = ["RunResult", "build_kwargs", "load_results", "run_benchmark", "train_and_evaluate"]
 
@@ -35,6 +36,8 @@ def run_dir(out: Path, algorithm: str, dataset: str, seed: int) -> Path:
 def write_result(result: RunResult, directory: Path) -> None:
     """Write a run's result as soon as it ends (to a temporary name first, so that no half file is ever read)."""
     directory.mkdir(parents=True, exist_ok=True)
+    if not result.provenance:
+        result.provenance = run_provenance()
     tmp = directory / f"{RESULT_FILE}.tmp"
     tmp.write_text(json.dumps(asdict(result), indent=1))
     os.replace(tmp, directory / RESULT_FILE)
@@ -90,10 +93,11 @@ def run_benchmark(
     """
     Run every (algorithm, dataset, seed) of a suite with the same budget through Ray, then write
     ``results.json``, ``results.csv``, ``curves.csv``, ``table.md`` and ``learning_curves.png`` under ``out``.
+    Without matplotlib (the ``plots`` extra) it says so before the first run and writes everything but the PNG.
 
     Datasets are made with the recipes in the current Minari storage (``MINARI_DATASETS_PATH``) by this process,
     flattened once, and shipped to the workers through Ray's object store, so a cluster needs no shared disk.
-    Without Ray installed (it comes with the ``extra`` install) the runs go one after another in this process.
+    Without Ray installed (it comes with the ``benchmark`` extra) the runs go one after another in this process.
 
     Runs that already have a result under ``out`` are skipped, so that the same call continues an interrupted
     grid; the report covers every result on disk and lists the runs still missing. The d3rlpy peers of a suite
@@ -124,7 +128,7 @@ def run_benchmark(
             ) from None
         ray = None
 
-    from sb3_adt.benchmark.report import write_report
+    from sb3_adt.benchmark.report import PLOTS_MISSING, plotting_available, write_report
 
     suite = SUITES[suite_name]
     algorithms = list(algorithms or suite.algorithms)
@@ -145,6 +149,9 @@ def run_benchmark(
         algorithms = [a for a in algorithms if not ALGORITHMS[a].peer]
     else:
         skipped_peers = []
+    # Optional imports are checked before the first run, not after hours of training.
+    if not plotting_available():
+        print(PLOTS_MISSING, file=sys.stderr, flush=True)
     n_seeds = suite.seeds if seeds is None else seeds
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

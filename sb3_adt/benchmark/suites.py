@@ -79,6 +79,13 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         kwargs={"batch_size": 256, "learning_rate": 4e-4},
         description="probe: batch 256 with the learning rate scaled with it (4e-4)",
     ),
+    "vadt-markov": AlgorithmSpec(
+        "sb3_adt.vadt:VADT",
+        kwargs={"context_len": 1, "batch_size": 256, "learning_rate": 3e-4, "max_grad_norm": float("inf")},
+        policy_kwargs={"timestep_embedding": False, "prompt": "none", "dropout": 0.0},
+        description="probe: the transformer as a Markov actor with IQL's actor settings (context 1, no clock, no "
+        "prompt, no dropout, lr 3e-4, no gradient clipping, batch 256)",
+    ),
     "dt": AlgorithmSpec(
         "sb3_adt.dt:DT", uses_critic=False, description="DT: return-to-go prompt, regression loss, no critic"
     ),
@@ -351,10 +358,28 @@ SUITES: dict[str, Suite] = {
                 "walker2d-medium-expert": ("walker2d", "medium-expert"),
             }.items()
         },
-        algorithms=("vadt-notime", "vadt-ends", "vadt-notime-ends", "vadt-selfnorm", "vadt-qprompt", "vadt-b256"),
+        algorithms=(
+            "vadt",
+            "vadt-notime",
+            "vadt-ends",
+            "vadt-notime-ends",
+            "vadt-selfnorm",
+            "vadt-qprompt",
+            "vadt-b256",
+        ),
         seeds=1,
         description="the cpu suite's budget and critics, one change at a time from V-ADT's defaults (screened on "
         "seed 0; the baseline is the cpu suite's own V-ADT): what makes the AWR transformer slow at a small budget",
+    ),
+    "awr-markov": replace(
+        _CPU,
+        datasets={"hopper-medium-expert": _cpu_mujoco("hopper", "medium-expert")},
+        algorithms=("vadt-markov",),
+        steps=20_000,
+        eval_freq=5000,
+        seeds=1,
+        description="the transformer as a Markov actor at the budget of IQL's actor in d3rlpy (20k steps, batch "
+        "256) on the cpu suite's hopper medium-expert critic: does the network itself cost?",
     ),
     "paper": Suite(
         datasets={

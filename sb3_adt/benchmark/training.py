@@ -50,6 +50,43 @@ class RunResult:
     error: str | None = None
     resumed_at: list[int] = field(default_factory=list)
     dataset_fingerprint: str = ""
+    #: When and on what the run was made (date, package versions, CPU model): see :func:`run_provenance`.
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+
+def cpu_model() -> str:
+    """The CPU's model name as ``lscpu`` prints it (speed figures differ between CPU kinds), or the platform's."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def run_provenance() -> dict[str, Any]:
+    """The date (UTC), the versions of the packages a score depends on and the CPU model, kept in ``result.json``."""
+    import datetime
+    from importlib.metadata import PackageNotFoundError, version
+
+    import torch as th
+
+    versions = {}
+    for package in ("sb3_adt", "torch", "stable_baselines3", "gymnasium", "gymnasium_robotics", "mujoco", "minari",
+                    "d3rlpy"):  # fmt: skip
+        try:
+            versions[package] = version(package)
+        except PackageNotFoundError:
+            continue
+    return {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "versions": versions,
+        "cpu": cpu_model(),
+        "torch_threads": th.get_num_threads(),
+    }
 
 
 def build_kwargs(suite: Suite, algorithm: str, dataset: DatasetSpec, seed: int) -> dict[str, Any]:

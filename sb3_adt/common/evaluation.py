@@ -163,8 +163,9 @@ def evaluate_policy(
 
 class RewardFeedingEvalCallback(EvalCallback):
     """
-    SB3's ``EvalCallback`` (same arguments, logs, best-model saving and ``evaluations.npz``) evaluating through
-    :func:`evaluate_policy` above, so DT's return-to-go is decremented during periodic evaluation.
+    SB3's ``EvalCallback`` (same arguments, printed lines, logs, best-model saving and ``evaluations.npz``)
+    evaluating through :func:`evaluate_policy` above, so DT's return-to-go is decremented during periodic
+    evaluation.
     """
 
     def __init__(self, *args: Any, normalize: Callable[[float], float] | None = None, **kwargs: Any) -> None:
@@ -184,14 +185,20 @@ class RewardFeedingEvalCallback(EvalCallback):
     def evaluate_now(self) -> bool:
         """Evaluate, log and save now (as at every ``eval_freq`` calls); returns whether to continue training."""
         if self.model.get_vec_normalize_env() is not None:
-            sync_envs_normalization(self.training_env, self.eval_env)
+            try:
+                sync_envs_normalization(self.training_env, self.eval_env)
+            except AttributeError as error:  # SB3's EvalCallback reports it the same way
+                raise AssertionError(
+                    "Training and eval env are not wrapped the same way, see "
+                    "https://stable-baselines3.readthedocs.io/en/master/guide/callbacks.html#evalcallback."
+                ) from error
         self._is_success_buffer = []
         returns, lengths = evaluate_policy(
             self.model, self.eval_env, n_eval_episodes=self.n_eval_episodes, deterministic=self.deterministic,
             render=self.render, warn=self.warn, return_episode_rewards=True, callback=self._log_success_callback,
         )  # fmt: skip
         mean_return, std_return = float(np.mean(returns)), float(np.std(returns))
-        mean_length = float(np.mean(lengths))
+        mean_length, std_length = float(np.mean(lengths)), float(np.std(lengths))
         self.last_mean_reward = mean_return
         if self.log_path is not None:
             self.evaluations_timesteps.append(self.num_timesteps)
@@ -206,13 +213,16 @@ class RewardFeedingEvalCallback(EvalCallback):
             )  # fmt: skip
         if self.verbose >= 1:
             print(f"Eval num_timesteps={self.num_timesteps}, episode_reward={mean_return:.2f} +/- {std_return:.2f}")
-            print(f"Episode length: {mean_length:.2f}")
+            print(f"Episode length: {mean_length:.2f} +/- {std_length:.2f}")
         self.logger.record("eval/mean_reward", mean_return)
         self.logger.record("eval/mean_ep_length", mean_length)
         if self.normalize is not None:
             self.logger.record("eval/normalized_score", float(self.normalize(mean_return)))
         if self._is_success_buffer:
-            self.logger.record("eval/success_rate", float(np.mean(self._is_success_buffer)))
+            success_rate = float(np.mean(self._is_success_buffer))
+            if self.verbose >= 1:
+                print(f"Success rate: {100 * success_rate:.2f}%")
+            self.logger.record("eval/success_rate", success_rate)
         self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
         self.logger.dump(self.num_timesteps)
         continue_training = True

@@ -54,9 +54,13 @@ class StitchEnv(gym.Env):
     :param goal_radius: distance within which the point is at ``c``, ``e`` or ``f``
     :param c_reward: reward per step at ``c`` (``e`` pays 1)
     :param f_reward: reward per step at the dead end ``f``
+    :param render_mode: ``"rgb_array"`` (what SB3's ``make_vec_env`` asks for) draws the plane, the three ends
+        and the point as an image; None renders nothing
     """
 
-    metadata: dict[str, Any] = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 10}
+    #: Side of the square image of ``render()``, in pixels.
+    render_size = 96
 
     def __init__(
         self,
@@ -66,10 +70,14 @@ class StitchEnv(gym.Env):
         goal_radius: float = 0.3,
         c_reward: float = 0.1,
         f_reward: float = 0.25,
+        render_mode: str | None = None,
     ) -> None:
         super().__init__()
         if start not in ("a", "d", "both"):
             raise ValueError(f"start must be 'a', 'd' or 'both', got {start!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.render_mode = render_mode
         self.start = start
         self.step_size = step_size
         self.start_noise = start_noise
@@ -102,6 +110,24 @@ class StitchEnv(gym.Env):
         at_f = bool(np.linalg.norm(self._position - POINT_F) <= self.goal_radius)
         reward = 1.0 if at_e else (self.c_reward if at_c else (self.f_reward if at_f else 0.0))
         return self._obs(), reward, False, False, {"success": at_e, "at_c": at_c, "at_f": at_f}
+
+    def render(self) -> np.ndarray | None:
+        """
+        With ``render_mode="rgb_array"``, an RGB image (``render_size`` square, uint8) of the plane [-1.5, 1.5]^2:
+        the ends ``c`` (yellow), ``e`` (green) and ``f`` (orange) as discs of the goal radius, the point in blue.
+        None otherwise.
+        """
+        if self.render_mode != "rgb_array":
+            return None
+        size = self.render_size
+        # Pixel centers in plane coordinates, y up (row 0 is the top of the image).
+        coords = (np.arange(size) + 0.5) / size * 3.0 - 1.5
+        x, y = np.meshgrid(coords, coords[::-1])
+        image = np.full((size, size, 3), 255, dtype=np.uint8)
+        for center, color in ((POINT_C, (230, 200, 0)), (POINT_E, (0, 170, 0)), (POINT_F, (240, 130, 0))):
+            image[np.hypot(x - center[0], y - center[1]) <= self.goal_radius] = color
+        image[np.hypot(x - self._position[0], y - self._position[1]) <= 0.08] = (0, 60, 220)
+        return image
 
 
 def register_stitch_env() -> None:

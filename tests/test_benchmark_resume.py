@@ -132,7 +132,7 @@ def test_markdown_table_gives_the_papers_numbers_beside_the_rows():
     results = [RunResult("vadt", "hopper-medium-replay", "x", 0, final_normalized=50.0, final_return=1.0)]
     table = markdown_table(results, "cpu", missing=[("dt", "hopper-medium-replay", 0)],
                            paper={"hopper-medium-replay": {"vadt": 83.5, "dt": 43.3}})  # fmt: skip
-    assert "paper, D4RL (not comparable)" in table and "vadt 83.5 · dt 43.3" in table
+    assert "paper, D4RL (not comparable; AntMaze's for PointMaze)" in table and "vadt 83.5 · dt 43.3" in table
     assert "| hopper-medium-replay | 50.0 | - (1 missing) |" in table
 
 

@@ -139,7 +139,7 @@ def markdown_table(
         + ("each run's evaluations, averaged over the run" if over_evaluations else "the final policy")
         + f", mean ± std over {len(seeds)} seed(s); `*` marks raw returns (no reference scores).",
         "",
-        "| dataset | " + " | ".join(algorithms) + (" | paper, D4RL (not comparable) |" if paper else " |"),
+        "| dataset | " + " | ".join(algorithms) + (" | paper, D4RL (not comparable; AntMaze's for PointMaze) |" if paper else " |"),
         "|---|" + "---|" * (len(algorithms) + bool(paper)),
     ]
     for dataset in datasets:

@@ -60,13 +60,13 @@ wheel-smoke: install
 	PYTHON=$(PYTHON) TORCH_INSTALL="$(TORCH_INSTALL)" .ci/wheel_smoke.sh
 
 bench: install
-	$(PY) benchmarks/bench_training.py $(BENCH_ARGS)
+	$(PY) speed/bench_training.py $(BENCH_ARGS)
 
 # The library versions of the cpu suite's kept results (so that its datasets come out the same), then d3rlpy, the
 # benchmark's optional reference. Without deps: d3rlpy 2.8.1 pins gymnasium==1.0.0, and sb3_adt keeps its own
 # gymnasium; these are the packages importing d3rlpy needs (gym only for its spaces, scikit-learn for PRDC).
 bench-deps: install
-	$(PY) -m pip install --quiet -r benchmarks/cpu_suite_versions.txt
+	$(PY) -m pip install --quiet -r sb3_adt/benchmark/cpu_suite_versions.txt
 	$(PY) -m pip install --quiet --no-deps d3rlpy==2.8.1
 	$(PY) -m pip install --quiet gym structlog colorama dataclasses-json scikit-learn
 

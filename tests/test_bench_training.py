@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch as th
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_training.py"
+SCRIPT = Path(__file__).resolve().parents[1] / "speed" / "bench_training.py"
 TINY = [
     "--quick", "--d-model", "16", "--n-layers", "1", "--context-len", "4", "--batch-size", "8",
     "--critic-batch-size", "16", "--critic-net-arch", "16", "--hiql-batch-size", "16", "--hiql-net-arch", "16",

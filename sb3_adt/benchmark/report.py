@@ -14,6 +14,10 @@ import numpy as np
 
 from sb3_adt.plots import algorithm_order as _algorithm_order
 
+#: The table's column of the paper's scores: other data and budget, and on PointMaze the paper's AntMaze of the same
+#: maze size (the paper has no PointMaze).
+PAPER_COLUMN = "paper, D4RL (not comparable; AntMaze's for PointMaze)"
+
 
 def normalized_scores(dataset_id: str, returns: np.ndarray) -> np.ndarray | None:
     """``100 * minari.get_normalized_score``, or None when the dataset carries no reference scores."""
@@ -139,7 +143,7 @@ def markdown_table(
         + ("each run's evaluations, averaged over the run" if over_evaluations else "the final policy")
         + f", mean ± std over {len(seeds)} seed(s); `*` marks raw returns (no reference scores).",
         "",
-        "| dataset | " + " | ".join(algorithms) + (" | paper, D4RL (not comparable; AntMaze's for PointMaze) |" if paper else " |"),
+        "| dataset | " + " | ".join(algorithms) + (f" | {PAPER_COLUMN} |" if paper else " |"),
         "|---|" + "---|" * (len(algorithms) + bool(paper)),
     ]
     for dataset in datasets:

@@ -15,8 +15,8 @@ reset states. For each saved V-ADT (or IQL) run of the suite, this prints, from 
   timestep embedding's input) started at that offset instead of 0: how much one input that no other part of the
   evaluation varies decides whether the walker falls (IQL has no clock, so it is left out there).
 
-    python benchmarks/medium_expert_blend.py --dataset walker2d-medium-expert --algos vadt iql
-    python benchmarks/medium_expert_blend.py --dataset walker2d-medium-expert --algos vadt --clock-offsets 0 1 2 5 10
+    python studies/medium_expert_blend.py --dataset walker2d-medium-expert --algos vadt iql
+    python studies/medium_expert_blend.py --dataset walker2d-medium-expert --algos vadt --clock-offsets 0 1 2 5 10
 
 Run it after ``python -m sb3_adt.benchmark --suite cpu`` has trained the runs (``--out`` and ``--minari-root`` as
 there); the behavior policies are needed only if the dataset must be made again.

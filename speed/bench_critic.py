@@ -5,7 +5,7 @@ IQL (V-ADT, the IQL baseline): Hopper's dims (11 / 3), V and twin Q of [256, 256
 dims (4 + 2 goal), value heads and high-level policy of [512, 512, 512] with LayerNorm, batch 256. The reference
 is the previous code: two separate MLPs, per-parameter Adam, SB3's ``polyak_update`` and ``.item()`` every step.
 
-    python benchmarks/bench_critic.py [--steps 200] [--threads 1] [--batch-size 256]
+    python speed/bench_critic.py [--steps 200] [--threads 1] [--batch-size 256]
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ suite's: the algorithms' ``segment_anchor="end"`` (the suite's ``dt-ends``). A s
 is taken from step 0 and padded after its end (masked, no loss), which the causal mask makes equivalent to d3rlpy's
 left padding.
 
-    python benchmarks/segment_ends.py --dataset walker2d-medium-expert --seeds 0 2 --out benchmark_results/probes
+    python studies/segment_ends.py --dataset walker2d-medium-expert --seeds 0 2 --out benchmark_results/probes
 
 ``--sampling starts --io-init torch`` keeps the suite's sampler and gives the input embeddings and the action head
 PyTorch's default initialization instead (d3rlpy's DT initializes only its inner layers at N(0, 0.02)).

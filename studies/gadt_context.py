@@ -6,8 +6,8 @@ HIQL critic per (maze, seed), so that they differ only in what they change. Ever
 ``<out>/runs/<variant>-<maze>-<seed>.json`` at once and skipped by a rerun, so the command can be stopped and run
 again; ``<out>/table.md`` is rebuilt from whatever has finished.
 
-    python benchmarks/gadt_context.py --mazes medium large --seeds 0 1 2 --out results/gadt_context
-    python benchmarks/gadt_context.py --variants new-ctx10 new-ctx1 hiql --jobs 2
+    python studies/gadt_context.py --mazes medium large --seeds 0 1 2 --out results/gadt_context
+    python studies/gadt_context.py --variants new-ctx10 new-ctx1 hiql --jobs 2
 
 The datasets are the recipes ``sb3_adt/pointmaze-<maze>-diverse-v0`` (made when missing, under
 ``MINARI_DATASETS_PATH``); evaluation is ``PointMaze_<Maze>_Diverse_GR-v3`` with ``continuing_task=False``.

@@ -2,7 +2,7 @@
 Time of ``OfflineData.from_minari`` on a 1M-step Minari dataset (1000 episodes x 1000 steps, Hopper's 11/3 dims),
 written once with Minari's own ``create_dataset_from_buffers`` (hdf5) under a temporary ``MINARI_DATASETS_PATH``.
 
-    python benchmarks/bench_flatten.py [--episodes 1000] [--steps 1000] [--root DIR] [--format hdf5]
+    python speed/bench_flatten.py [--episodes 1000] [--steps 1000] [--root DIR] [--format hdf5]
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ AdamW) at the paper's shape (d 128, 3 layers, 1 head, context 20, 11-dim state, 
 
 Timed in one process, interleaved in blocks, one thread by default; the ratios are against ``autocast``.
 
-    python benchmarks/bench_bf16_weights.py [--batch-size 256] [--threads 1] [--rounds 15]
+    python speed/bench_bf16_weights.py [--batch-size 256] [--threads 1] [--rounds 15]
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ and ``bf16=True``) against d3rlpy's ``IQL``; G-ADT's HIQL critic update (fp32 an
 flattening a 1M-step Minari dataset; and ``predict`` latency with a full context for 1 and 16 envs. Prints a table
 (figure, value, unit, target, ratio, pass/fail) and writes it as JSON with the machine it ran on.
 
-    python benchmarks/bench_training.py [--quick] [--threads 1] [--steps 20] [--json PATH] [--skip-d3rlpy]
+    python speed/bench_training.py [--quick] [--threads 1] [--steps 20] [--json PATH] [--skip-d3rlpy]
 
 Every figure is the median of per-step wall times after warm-up steps. Ratios are taken between figures of the same
 run (the machines are shared and noisy): a speed-up is the reference's time over sb3_adt's.
@@ -42,6 +42,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 NOT_INSTALLED = "d3rlpy not installed"
+SKIPPED = "compile skipped (--skip-compile)"
 
 # ---- the reference Decision Transformer (CORL's design, written for this benchmark) ----------------------------
 
@@ -283,7 +284,7 @@ def write_random_dataset(
         minari.create_dataset_from_buffers(
             dataset_id=dataset_id, buffer=buffers, env=env_id, observation_space=observation_space,
             action_space=action_space, algorithm_name="random", author="sb3_adt benchmark",
-            author_email="bench@example.org", code_permalink="benchmarks/bench_training.py", data_format="hdf5",
+            author_email="bench@example.org", code_permalink="speed/bench_training.py", data_format="hdf5",
         )  # fmt: skip
 
 
@@ -317,6 +318,7 @@ def machine_info(device: th.device) -> dict[str, Any]:
         "cpu_count": os.cpu_count(),
         "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "bf16_cpu_flags": sorted(flags & {"amx_bf16", "avx512_bf16"}),
+        "vector_flags": " ".join(sorted(flags & {"avx2", "fma", "avx512f", "avx512_vnni", "amx_tile", "amx_int8"})),
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
         "platform": platform.platform(),
         "python": platform.python_version(),
@@ -406,6 +408,40 @@ def with_bf16(model: Any, fn: Callable[[], Any]) -> Callable[[], Any]:
     return step
 
 
+#: The first call of each compiled step (the compile), in seconds; a row of its own.
+COMPILE_SECONDS: dict[str, float] = {}
+
+
+def with_compiled(model: Any, fn: Callable[[], Any], name: str) -> Callable[[], Any]:
+    """
+    ``fn`` run with the model's compiled steps (``compile=True``: the actor loss and the critic's losses); the first
+    call, which compiles, is timed into ``COMPILE_SECONDS[name]``.
+    """
+    from sb3_adt.common.precision import compiled
+    from sb3_adt.common.training_loop import actor_loss
+
+    critic = getattr(model.policy, "critic", None)
+    graphs = {"actor": compiled(actor_loss), "critic": None}
+    if critic is not None:
+        critic.set_compiled(True)
+        graphs["critic"], critic._compiled = critic._compiled, None
+
+    def step() -> Any:
+        model._compiled_actor_loss = graphs["actor"]
+        if critic is not None:
+            critic._compiled = graphs["critic"]
+        start = time.perf_counter()
+        try:
+            return fn()
+        finally:
+            COMPILE_SECONDS.setdefault(name, time.perf_counter() - start)
+            model._compiled_actor_loss = None
+            if critic is not None:
+                critic._compiled = None
+
+    return step
+
+
 def actor_steps(bench: Bench, data: Any) -> tuple[Any, dict[str, Callable[[], Any]]]:
     """
     A V-ADT at the given shapes, with its relabeled segment sampler, and the gradient steps of the actor group:
@@ -443,7 +479,11 @@ def actor_steps(bench: Bench, data: Any) -> tuple[Any, dict[str, Callable[[], An
         schedule.step()
         return loss.item()
 
-    return vadt, {"fp32": vadt.train_step, "bf16": with_bf16(vadt, vadt.train_step), "corl": ref_step}
+    steps = {"fp32": vadt.train_step, "bf16": with_bf16(vadt, vadt.train_step), "corl": ref_step}
+    if not args.skip_compile:
+        steps["compiled"] = with_compiled(vadt, vadt.train_step, "actor, fp32")
+        steps["compiled_bf16"] = with_bf16(vadt, with_compiled(vadt, vadt.train_step, "actor, bf16"))
+    return vadt, steps
 
 
 def d3rlpy_dataset(d3rlpy: Any, data: Any) -> Any:
@@ -502,10 +542,13 @@ def critic_steps(bench: Bench, vadt: Any, data: Any) -> dict[str, Callable[[], A
         iql.train_step()
 
     critic_step = lambda: vadt._critic_update(transitions)  # noqa: E731
-    return {
+    steps = {
         "critic": critic_step, "critic_bf16": with_bf16(vadt, critic_step), "iql": iql_step,
         "iql_bf16": with_bf16(iql, iql_step),
     }  # fmt: skip
+    if not args.skip_compile:
+        steps["critic_compiled"] = with_compiled(vadt, critic_step, "IQL critic, fp32")
+    return steps
 
 
 def d3rlpy_iql_step(bench: Bench, d3rlpy: Any, dataset: Any) -> Callable[[], Any]:
@@ -534,13 +577,24 @@ def bench_hiql(bench: Bench, goal_data: Any) -> tuple[list[Figure], list[int]]:
     )  # fmt: skip
     goals = gadt._make_transition_sampler()
     step = lambda: gadt._critic_update(goals)  # noqa: E731
-    times = bench.timed({"fp32": step, "bf16": with_bf16(gadt, step)})
+    steps = {"fp32": step, "bf16": with_bf16(gadt, step)}
+    if not args.skip_compile:
+        steps["compiled"] = with_compiled(gadt, step, "HIQL critic, fp32")
+        steps["compiled_bf16"] = with_bf16(gadt, with_compiled(gadt, step, "HIQL critic, bf16"))
+    times = bench.timed(steps)
     hiql = measured("sb3_adt HIQL critic update (G-ADT pretraining)", times["fp32"])
     hiql.note = f"{1e3 / hiql.value:.1f} steps/s"
     bf16 = measured("sb3_adt HIQL critic update, bf16=True", times["bf16"])
     bf16.ratio, bf16.ratio_unit, bf16.note = hiql.value / bf16.value, "x fp32", f"{1e3 / bf16.value:.1f} steps/s"
+    rows = [hiql, bf16]
+    for key, label in (("compiled", "compile=True"), ("compiled_bf16", "compile=True, bf16=True")):
+        row = Figure(f"sb3_adt HIQL critic update, {label}", None, "ms", note=SKIPPED)
+        if key in times:
+            row = measured(row.name, times[key])
+            row.ratio, row.ratio_unit = hiql.value / row.value, "x fp32"
+        rows.append(row)
     hidden = [m.out_features for m in gadt.policy.critic.v_nets[0] if isinstance(m, nn.Linear)][:-1]
-    return [hiql, bf16], hidden
+    return rows, hidden
 
 
 def run(args: argparse.Namespace) -> tuple[list[Figure], dict[str, Any]]:
@@ -579,6 +633,13 @@ def run(args: argparse.Namespace) -> tuple[list[Figure], dict[str, Any]]:
     bf16 = measured("sb3_adt V-ADT actor step, bf16=True", times["bf16"])
     bf16.ratio, bf16.ratio_unit, bf16.note = actor.value / bf16.value, "x fp32", f"{1e3 / bf16.value:.2f} steps/s"
     corl = measured("reference CORL-style DT step (nn.MultiheadAttention, 3 tokens)", times["corl"])
+    actor_compiled = []
+    for key, label in (("compiled", "compile=True"), ("compiled_bf16", "compile=True, bf16=True")):
+        row = Figure(f"sb3_adt V-ADT actor step, {label}", None, "ms", note=SKIPPED)
+        if key in times:
+            row = measured(row.name, times[key])
+            speedup(row, actor, row, 1.6, ">= 1.6x eager fp32")
+        actor_compiled.append(row)
     d3_dt = absent("d3rlpy DecisionTransformer update")
     d3_traj = absent("d3rlpy trajectory sampling, per batch")
     if d3rlpy is not None:
@@ -599,7 +660,7 @@ def run(args: argparse.Namespace) -> tuple[list[Figure], dict[str, Any]]:
     sampler.target = "< 2% of an actor step"
     sampler.ratio, sampler.ratio_unit = 100 * sampler.value / actor.value, "% of actor step"
     sampler.passed = sampler.ratio < 2.0
-    figures = [actor, bf16, corl, d3_dt, *against_bf16, d3_traj, sampler]
+    figures = [actor, bf16, *actor_compiled, corl, d3_dt, *against_bf16, d3_traj, sampler]
 
     bench.log("critic group: IQL critic and IQL baseline, fp32 and bf16" + (", d3rlpy IQL" if d3rlpy else ""))
     steps = critic_steps(bench, vadt, data)
@@ -608,6 +669,9 @@ def run(args: argparse.Namespace) -> tuple[list[Figure], dict[str, Any]]:
     times = bench.timed(steps)
     critic = measured("sb3_adt IQL critic update (V-ADT pretraining)", times["critic"])
     critic_bf16 = measured("sb3_adt IQL critic update, bf16=True", times["critic_bf16"])
+    critic_compiled = Figure("sb3_adt IQL critic update, compile=True", None, "ms", note=SKIPPED)
+    if "critic_compiled" in times:
+        critic_compiled = measured(critic_compiled.name, times["critic_compiled"])
     full = measured("sb3_adt IQL baseline update (critic + actor)", times["iql"])
     full_bf16 = measured("sb3_adt IQL baseline update, bf16=True", times["iql_bf16"])
     d3_iql = absent("d3rlpy IQL update (critic + actor)")
@@ -617,11 +681,14 @@ def run(args: argparse.Namespace) -> tuple[list[Figure], dict[str, Any]]:
         sample = lambda: dataset.sample_transition_batch(args.critic_batch_size)  # noqa: E731
         d3_trans = measured(d3_trans.name, bench.timed({"sample": sample}, n_warmup=1)["sample"])
     # d3rlpy's IQL has no bf16 option: its update is the fp32 reference of both sb3_adt rows.
-    for ours, fp32 in ((critic, critic), (critic_bf16, critic), (full, full), (full_bf16, full)):
+    pairs = [(critic, critic), (critic_bf16, critic), (full, full), (full_bf16, full)]
+    if critic_compiled.value is not None:
+        pairs.append((critic_compiled, critic))
+    for ours, fp32 in pairs:
         speedup(ours, d3_iql, ours, 2.0, ">= 2x faster than d3rlpy IQL")
         if ours is not fp32:
             ours.note = f"{fp32.value / ours.value:.2f}x fp32"
-    figures += [critic, critic_bf16, full, full_bf16, d3_iql, d3_trans]
+    figures += [critic, critic_bf16, critic_compiled, full, full_bf16, d3_iql, d3_trans]
 
     bench.log("HIQL critic, fp32 and bf16")
     hiql, hiql_hidden = bench_hiql(bench, OfflineData.from_minari("bench/goals-v0"))
@@ -643,11 +710,13 @@ def run(args: argparse.Namespace) -> tuple[list[Figure], dict[str, Any]]:
             row.note = f"{torch_row.value / row.value:.2f}x torch predict"
         figures.append(row)
     figures.append(flatten)
+    for name, seconds in COMPILE_SECONDS.items():
+        figures.append(Figure(f"compile time (first compiled step), {name}", seconds, "s"))
 
     names = (
         "state_dim", "action_dim", "d_model", "n_layers", "n_heads", "context_len", "batch_size", "critic_batch_size",
         "critic_net_arch", "hiql_batch_size", "dataset_steps", "flatten_steps", "flatten_repeats", "steps", "warmup",
-        "min_seconds", "predict_calls", "quick", "seed",
+        "min_seconds", "predict_calls", "quick", "seed", "skip_compile",
     )  # fmt: skip
     config = {name: getattr(args, name) for name in names}
     config["hiql_net_arch"] = hiql_hidden
@@ -689,9 +758,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--json",
         type=Path,
         default=DEFAULT_JSON,
-        help="where to write the figures (default benchmarks/results/training.json)",
+        help="where to write the figures (default speed/results/training.json)",
     )
     add("--skip-d3rlpy", action="store_true", help="leave out the d3rlpy rows even when it is installed")
+    add("--skip-compile", action="store_true", help="leave out the compile=True rows (each compile takes tens of s)")
     add("--state-dim", type=int, default=11, help="state dimension (default 11, Hopper's)")
     add("--action-dim", type=int, default=3, help="action dimension (default 3, Hopper's)")
     add("--d-model", type=int, default=128, help="transformer width (paper: 128)")
@@ -742,6 +812,8 @@ def main(argv: list[str] | None = None) -> list[Figure]:
         f"actor d {c['d_model']}, {c['n_layers']} layers, {c['n_heads']} head(s), context {c['context_len']}, "
         f"batch {c['batch_size']}; state/action {c['state_dim']}/{c['action_dim']}; medians of >= {c['steps']} steps"
     )
+    bf16_flags = ", ".join(m["bf16_cpu_flags"]) or "no AMX / AVX-512 BF16"
+    print(f"CPU flags (bf16 / vector): {bf16_flags}; {m['vector_flags']}")
     print(format_table(figures))
     failed = [f"{f.name} [{f.target}]" for f in figures if f.passed is False]
     print(

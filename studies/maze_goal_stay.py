@@ -11,7 +11,7 @@ prints:
 - for each saved run, from deterministic episodes from the suite's evaluation seed: the return, the step of the
   first arrival, the share of the steps after it spent at the goal, the speed at arrival and the number of exits.
 
-    python benchmarks/maze_goal_stay.py --dataset pointmaze-large --algos vadt iql dt gadt hiql
+    python studies/maze_goal_stay.py --dataset pointmaze-large --algos vadt iql dt gadt hiql
 
 Run it after ``python -m sb3_adt.benchmark --suite cpu`` has trained the runs (``--out`` and ``--minari-root`` as
 there).

@@ -7,7 +7,7 @@ critic steps at 256, so its actor sees about 27 times the samples. This reruns s
 critic (nothing is pretrained again) with the actor budget given here, evaluated as the suite evaluates (same
 evaluation seeds and episodes), and prints each seed's final return, its median episode and the normalized score.
 
-    python benchmarks/iql_actor_budget.py --dataset halfcheetah-medium-replay --steps 20000 --batch-size 256
+    python studies/iql_actor_budget.py --dataset halfcheetah-medium-replay --steps 20000 --batch-size 256
 
 Run it after ``python -m sb3_adt.benchmark --suite cpu`` has trained the dataset's V-ADT or IQL runs (``--out`` and
 ``--minari-root`` as there), so that their critics are in the cache; ``--train-missing-critic`` pretrains a missing

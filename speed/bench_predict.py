@@ -12,7 +12,7 @@ Hopper-like task (11-dim state, 3-dim action): median milliseconds per call for 
 All are timed in the same process, interleaved in blocks of 50 calls, so that the ratios hold on a noisy machine.
 Before timing, the ONNX actions are checked against torch's on the same calls.
 
-    python benchmarks/bench_predict.py [--calls 2000] [--threads 1]
+    python speed/bench_predict.py [--calls 2000] [--threads 1]
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ teacher-forced (the data's own return-to-go, states and past actions, the model 
 - the model's first action from the evaluation env's reset (target return as in the suite), on the line from the
   medium half's mean first action (0) to the expert half's (1).
 
-    python benchmarks/dt_episode_start.py --dataset walker2d-medium-expert \\
+    python studies/dt_episode_start.py --dataset walker2d-medium-expert \\
         benchmark_results/cpu/runs/dt benchmark_results/probes/runs/dt-ends
 
 Each argument is an algorithm's run folder (``<out>/runs/<algo>``); its ``<dataset>/seed_*/model.zip`` are read.

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from sb3_adt.common.export import METADATA_KEY, observation_arrays
+from sb3_adt.common.validation import check_finite_observations
 
 
 @dataclass(frozen=True)
@@ -92,7 +93,8 @@ class OnnxPolicy:
         """
         Act on the current observation given the context in ``state``, as the model's ``predict`` does.
 
-        :param observation: one observation or a batch from a VecEnv (dicts for goal envs)
+        :param observation: one observation or a batch from a VecEnv (dicts for goal envs); a NaN or inf in it is
+            refused with an error naming the env, as by the model's ``predict``
         :param state: the context returned by the previous call (None at the start)
         :param episode_start: per env, whether ``observation`` starts a new episode (its context is cleared)
         :param deterministic: unused, the policy is deterministic
@@ -105,6 +107,8 @@ class OnnxPolicy:
         if not vectorized:
             arrays = [a[None] for a in arrays]
         n = len(arrays[0])
+        # As the model's predict: a NaN kept in the context would make every later action of its env NaN.
+        check_finite_observations(dict(zip(self.observation_keys, arrays, strict=True)), n)
         ctx = self.initial_context(n) if state is None else state
         if ctx.n_envs != n:
             raise ValueError(f"The state holds {ctx.n_envs} envs but {n} observations came: pass the state of this "

@@ -124,3 +124,73 @@ def test_the_default_policy_trains_on_a_goal_dataset_with_its_env(goal_dataset, 
                 seed=0, **kwargs).learn(5)  # fmt: skip
     mean, _ = evaluate_policy(model, env, n_eval_episodes=1)
     assert np.isfinite(mean)
+
+
+def test_iql_actor_predicts_held_out_actions_of_a_clean_controller(minari_root):
+    """
+    The learning signal: trained on a noiseless swing-up controller's data, IQL's actor predicts the actions of
+    held-out episodes (other reset states) far better than the best constant action, whose error is their variance.
+    """
+    from sb3_adt.common.datasets import OfflineData
+    from sb3_adt.datasets.pendulum import make_pendulum_dataset
+
+    make_pendulum_dataset("test/pendulum-clean-v0", n_episodes=10, max_noise=0.0, seed=0)
+    held_out = OfflineData.from_minari(
+        make_pendulum_dataset("test/pendulum-clean-held-out-v0", n_episodes=4, max_noise=0.0, seed=1)
+    )
+    th.manual_seed(0)
+    model = IQL(dataset="test/pendulum-clean-v0", critic_steps=200, reward_scale=0.1, batch_size=64,
+                learning_rate=1e-3, policy_kwargs=dict(net_arch=[64, 64]), seed=0)  # fmt: skip
+    model.learn(500, log_interval=None)
+    predicted, _ = model.predict(held_out.states, deterministic=True)
+    mse, variance = np.mean((predicted - held_out.actions) ** 2), held_out.actions.var(axis=0).mean()
+    # Measured: 0.27 against a variance of 0.68 (0.87 with learning_rate=1e-9, an actor that does not learn).
+    assert mse < 0.6 * variance, (mse, variance)
+
+
+def goal_controller(obs: dict) -> np.ndarray:
+    # A PD controller that heads for the episode's desired goal: the data's action is a function of state and goal.
+    return np.clip(2.0 * (obs["desired_goal"] - obs["achieved_goal"]) - 0.5 * obs["observation"][2:], -1.0, 1.0)
+
+
+def goal_rollouts(n_episodes: int, seed: int, noise: float) -> list:
+    from minari.data_collector import EpisodeBuffer
+
+    env = gym.make("PointMaze_Open-v3", continuing_task=True, reset_target=False, max_episode_steps=50)
+    rng, buffers = np.random.default_rng(seed), []
+    for i in range(n_episodes):
+        obs, _ = env.reset(seed=seed + i)
+        observations, actions, rewards = {k: [v] for k, v in obs.items()}, [], []
+        for _ in range(50):
+            action = np.clip(goal_controller(obs) + noise * rng.standard_normal(2), -1.0, 1.0).astype(np.float32)
+            obs, reward, _, _, _ = env.step(action)
+            for key, value in obs.items():
+                observations[key].append(value)
+            actions.append(action)
+            rewards.append(float(reward))
+        buffers.append(EpisodeBuffer(observations={k: np.stack(v) for k, v in observations.items()},
+                                     actions=np.stack(actions), rewards=rewards, terminations=[False] * 50,
+                                     truncations=[False] * 49 + [True], infos={}))  # fmt: skip
+    return buffers
+
+
+def test_hiql_predicts_held_out_actions_of_a_goal_directed_controller(goal_dataset):
+    """
+    The learning signal: trained on a noisy goal-directed controller, HIQL (subgoal from the high level, action from
+    the low level) predicts the noiseless controller's actions on held-out goals better than any constant action.
+    """
+    from sb3_adt.hiql import HIQL
+
+    from helpers import make_dataset
+
+    make_dataset("test/pointmaze-open-goal-v0", "PointMaze_Open-v3", goal_rollouts(20, seed=0, noise=0.2))
+    th.manual_seed(0)
+    model = HIQL(dataset="test/pointmaze-open-goal-v0", batch_size=64, learning_rate=1e-3, critic_steps=300,
+                 critic_batch_size=64, way_steps=5, critic_net_arch=[64, 64], policy_kwargs=dict(net_arch=[64, 64]),
+                 seed=0).learn(500, log_interval=None)  # fmt: skip
+    held_out = goal_rollouts(4, seed=1000, noise=0.0)
+    predicted = [model.predict({k: v[:-1] for k, v in b.observations.items()}, deterministic=True)[0] for b in held_out]
+    actions = np.concatenate([b.actions for b in held_out])
+    mse, variance = np.mean((np.concatenate(predicted) - actions) ** 2), actions.var(axis=0).mean()
+    # Measured: 0.17 against a variance of 0.29 (0.27 with learning_rate=1e-9, a policy that does not learn).
+    assert mse < 0.8 * variance, (mse, variance)

@@ -140,3 +140,30 @@ def test_vadt_predict_ignores_rewards(pendulum_dataset):
         a2, s2 = model.policy.predict(obs[t], s2, rewards=np.array([5.0, -5.0]))
         np.testing.assert_allclose(a1, a2)
         np.testing.assert_allclose(s1.prompts, s2.prompts)
+
+
+def test_dt_reaches_a_rewarding_end_of_the_stitch_task_unlike_a_random_policy(minari_root):
+    """
+    The learning signal: prompted with the data's best return, DT follows the data's best path out of the start
+    (a->f, about 4.5) on the tiny stitch env, where random actions almost never reach a rewarding end.
+    """
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_adt.datasets.stitch import STITCH_ENV_ID, make_stitch_dataset, register_stitch_env
+
+    register_stitch_env()
+    dataset = make_stitch_dataset(n_episodes=100, seed=0, dataset_id="test/stitch-dt-v0", n_ref_episodes=1)
+    th.manual_seed(0)
+    model = DT(dataset=dataset, context_len=5, batch_size=32, warmup_steps=20, learning_rate=1e-3,
+               policy_kwargs=dict(d_model=32, n_layers=1), seed=0).learn(400, log_interval=None)  # fmt: skip
+    dt_mean, _ = evaluate_policy(model, make_vec_env(STITCH_ENV_ID, n_envs=4, seed=123), n_eval_episodes=8)
+    env, rng, random_returns = gym.make(STITCH_ENV_ID), np.random.default_rng(0), []
+    for i in range(8):
+        env.reset(seed=123 + i)
+        ret, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(rng.uniform(-1.0, 1.0, size=2))
+            ret, done = ret + reward, terminated or truncated
+        random_returns.append(ret)
+    # Measured: DT 4.25 (dataset seeds 0 and 1; 2.0 on seed 2), random 0.125, 0.0 with learning_rate=1e-9.
+    assert dt_mean > np.mean(random_returns) + 1.0, (dt_mean, np.mean(random_returns))

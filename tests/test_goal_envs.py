@@ -11,6 +11,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_adt import DT, GADT, HIQL, IQL, VADT
 from sb3_adt.common.datasets import OfflineData
+from sb3_adt.common.policies import HierarchicalTransformerPolicy
 from sb3_adt.common.wrappers import FlattenGoalDict, recover_env
 from sb3_adt.datasets.kitchen import KitchenEnvError, kitchen_env_works, make_kitchen_structured_dataset
 
@@ -65,6 +66,8 @@ def test_every_network_sees_the_ants_position(antmaze, algorithm):
     (a1, s1), (a2, s2) = model.predict(here, episode_start=start), model.predict(there, episode_start=start)
     assert np.abs(a1 - a2).max() > 1e-4, "the action ignores the ant's position"
     if algorithm in (VADT, GADT, HIQL):
+        if algorithm is HIQL:  # its predict returns no state, as SB3's MLP policies: the context of the base's
+            s1, s2 = (HierarchicalTransformerPolicy.predict(policy, o, None, start)[1] for o in (here, there))
         assert np.abs(s1.prompts - s2.prompts).max() > 1e-4, "the prompt ignores the ant's position"
     with th.no_grad():
         obs = [policy.obs_to_tensor(o)[0] for o in (here, there)]

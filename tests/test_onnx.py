@@ -51,7 +51,8 @@ def test_the_exported_policy_acts_as_predict_over_whole_episodes(name, n_envs, i
         action, state = model.predict(obs, state, episode_start=starts, **feed)
         onnx_action, onnx_state = onnx.predict(obs, onnx_state, episode_start=starts, rewards=rewards)
         np.testing.assert_allclose(onnx_action, action, rtol=0, atol=1e-5)
-        np.testing.assert_array_equal(onnx_state.lengths, state.lengths)
+        if state is not None:  # IQL's and HIQL's predict return None, as SB3's MLP policies
+            np.testing.assert_array_equal(onnx_state.lengths, state.lengths)
         obs, rewards, starts, _ = env.step(action)
         feed = {"rewards": rewards} if feed else {}
         episodes += starts

@@ -40,7 +40,7 @@ def vadt_pendulum(tmp_path_factory):
         patch.setenv("MINARI_DATASETS_PATH", str(tmp_path_factory.mktemp("minari")))
         dataset = make_pendulum_dataset("sb3_adt/pendulum-plots-v0", n_episodes=3, seed=0)
         model = VADT(dataset=dataset, critic_steps=30, critic_batch_size=64, batch_size=8, context_len=4,
-                     warmup_steps=2, reward_scale=0.1, value_prompt_scale=0.1, seed=0,
+                     warmup_steps=2, reward_scale=0.1, reward_shift=0.5, value_prompt_scale=0.1, seed=0,
                      policy_kwargs=dict(d_model=16, n_layers=1))  # fmt: skip
         model.learn(3)
         yield model, dataset
@@ -85,14 +85,25 @@ def test_plot_value_prompt_writes_v_beside_the_returns_of_a_dataset_episode(vadt
     path = tmp_path / "value.png"
     plot_value_prompt(model, episode, path=path, dpi=50)
     assert _png_shape(path) == (round(3.8 * 50), round(7.0 * 50))
-    along = value_prompt_along(model, episode)
+    import matplotlib.pyplot as plt
+    import torch as th
+
     t = len(episode.rewards)
-    assert along["value"].shape == along["returns"].shape == (t,)
-    np.testing.assert_allclose(along["prompt"], along["value"] * 0.1)
-    # The last step's return is its own (scaled) reward, and each earlier one adds the discounted rest.
-    scaled = episode.rewards * 0.1
-    np.testing.assert_allclose(along["returns"][-1], scaled[-1], rtol=1e-6)
-    np.testing.assert_allclose(along["returns"][-2], scaled[-2] + model.gamma * scaled[-1], rtol=1e-6)
+    fig = plot_value_prompt(model, episode)
+    value_line, returns_line = fig.axes[0].get_lines()
+    plt.close(fig)
+    assert len(value_line.get_ydata()) == len(returns_line.get_ydata()) == t
+    # The drawn V is the prompt the policy feeds its transformer, from the episode's own observations, unscaled.
+    policy = model.policy
+    with th.no_grad():
+        obs = th.as_tensor(episode.observations[:-1], dtype=th.float32)
+        prompt = policy.observation_prompt(obs, policy.obs_to_state(obs))[:, 0].numpy()
+    np.testing.assert_allclose(value_line.get_ydata() * model.value_prompt_scale, prompt, rtol=1e-5, atol=1e-6)
+    # The drawn return is the discounted sum of the critic's rewards (scaled by 0.1, shifted by 0.5) from each step
+    # on, summed here.
+    scaled = episode.rewards * 0.1 + 0.5
+    returns = [sum(model.gamma**k * r for k, r in enumerate(scaled[i:])) for i in range(t)]
+    np.testing.assert_allclose(returns_line.get_ydata(), returns, rtol=1e-6)
 
 
 def test_plot_value_prompt_rolls_out_on_an_env_and_refuses_both_sources(vadt_pendulum, tmp_path):

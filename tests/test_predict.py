@@ -176,3 +176,27 @@ def test_a_state_that_is_not_a_context_of_this_model_is_refused():
     with pytest.raises(ValueError, match="episode_start has 3 values but 2"):
         policy.predict(obs, state, episode_start=np.zeros(3, bool))
     assert isinstance(policy.predict(obs, state)[1], TransformerContext)
+
+
+@pytest.mark.parametrize("space", [BOX, GOALS], ids=["box", "goal-dict"])
+def test_a_non_finite_observation_is_refused_naming_its_env(space):
+    """A NaN in the context made every later action of that env NaN; it is refused, and the context kept clean."""
+    from sb3_adt.iql.policies import IQLPolicy
+
+    rng = np.random.default_rng(0)
+    for policy in (make_policy(space), IQLPolicy(space, ACTIONS, lambda _: 1e-3).eval()):
+        state = None
+        for t in range(6):  # past the first K steps: the traced full-window path too
+            obs = goal_obs(3, rng) if space is GOALS else rng.normal(size=(3, 3))
+            _, state = policy.predict(obs, state, episode_start=np.array([t == 0] * 3))
+        part = "desired_goal" if space is GOALS else None
+        bad = goal_obs(3, rng) if space is GOALS else rng.normal(size=(3, 3))
+        (bad[part] if part else bad)[1, 0] = np.nan
+        where = r"observation\['desired_goal'\]" if part else "the observation"
+        with pytest.raises(ValueError, match=rf"non-finite value \(NaN or inf\) in {where} of env 1\b"):
+            policy.predict(bad, state)
+        (bad[part] if part else bad)[1, 0] = np.inf
+        with pytest.raises(ValueError, match="of env 1"):
+            policy.predict(bad, state)
+        good, _ = policy.predict(obs, state)
+        assert np.isfinite(good).all()

@@ -203,3 +203,119 @@ def test_the_warm_up_is_never_more_than_a_tenth_of_the_run(pendulum_dataset):
     assert model.warmup_length == 10
     short = VADT(dataset=pendulum_dataset, learning_rate=1e-3, warmup_steps=3, **kwargs).learn(50, log_interval=None)
     assert short.warmup_length == 3
+
+
+# ---- the second hour: rl-zoo3 habits, hidden arguments, the critic's budget -----------------------------------
+
+
+def test_a_vec_normalize_env_is_refused_wherever_the_model_takes_an_env(vadt, pendulum_dataset, tmp_path):
+    """VecNormalize's observations would be normalized again by the model's dataset statistics: wrong, silently."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    normalized = VecNormalize(make_vec_env("Pendulum-v1", n_envs=2), norm_reward=False)
+    why = r"VecNormalize.*normalize observations themselves.*statistics of their dataset.*without VecNormalize"
+    with pytest.raises(ValueError, match=why):
+        VADT(dataset=pendulum_dataset, env=normalized, **SMALL)
+    with pytest.raises(ValueError, match=why):
+        vadt.set_env(normalized)
+    vadt.save(tmp_path / "vadt.zip")
+    with pytest.raises(ValueError, match=why):
+        VADT.load(tmp_path / "vadt.zip", env=normalized)
+    vadt.set_env(normalized.venv)  # the unwrapped VecEnv, as the error says
+    assert vadt.get_vec_normalize_env() is None
+
+
+ALL_ALGORITHMS = [VADT, GADT, DT, IQL, HIQL]
+
+
+@pytest.mark.parametrize("algorithm", ALL_ALGORITHMS, ids=lambda a: a.__name__)
+def test_every_constructor_argument_is_in_the_signature_and_documented(algorithm):
+    import inspect
+
+    parameters = inspect.signature(algorithm.__init__).parameters
+    assert not any(p.kind is p.VAR_KEYWORD for p in parameters.values())
+    shared = {"warmup_steps", "max_grad_norm", "seed", "verbose", "device", "tensorboard_log", "policy_kwargs"}
+    critic = {"critic_steps", "critic_batch_size", "reward_scale"}
+    assert shared | (set() if algorithm is DT else critic) <= set(parameters)
+    for name in set(parameters) - {"self"}:
+        assert f":param {name}:" in algorithm.__doc__, f"{algorithm.__name__} does not document {name}"
+
+
+@pytest.mark.parametrize("algorithm", ALL_ALGORITHMS, ids=lambda a: a.__name__)
+def test_a_misspelled_keyword_names_the_algorithm_and_the_closest_argument(algorithm, minari_root):
+    with pytest.raises(TypeError, match=rf"{algorithm.__name__}\(\) got an unexpected keyword argument 'warmup_step'"
+                                        r"\. Did you mean 'warmup_steps'\?"):  # fmt: skip
+        algorithm(dataset="missing/not-there-v0", warmup_step=10)
+
+
+def test_dt_refuses_critic_arguments_with_the_reason(minari_root):
+    with pytest.raises(ValueError, match="DT does not take critic_steps=5: DT has no critic"):
+        DT(dataset="missing/not-there-v0", critic_steps=5)
+
+
+def test_a_critic_that_dwarfs_learn_is_announced_at_once_with_its_time(pendulum_dataset):
+    """learn(1000) with the default 1M critic steps ran for hours without a word at verbose=0."""
+    model = VADT(dataset=pendulum_dataset, verbose=0, critic_net_arch=[16], critic_batch_size=32, seed=0,
+                 policy_kwargs=dict(d_model=16, n_layers=1))  # fmt: skip
+    assert model.critic_steps == 1_000_000
+    update, start = model._critic_update, time.time()
+
+    def update_at_most_50_times(sampler):
+        if model._critic_num_timesteps >= 50:
+            raise RuntimeError("no warning within the critic's first 50 steps")
+        return update(sampler)
+
+    model._critic_update = update_at_most_50_times
+    with warnings.catch_warnings():
+        # As an error, the warning also stops the pretraining: it came within the first steps.
+        warnings.simplefilter("error", UserWarning)
+        announced = (
+            r"VADT\.learn\(1000\) first pretrains the critic for 1,000,000 gradient steps .*about [\d.]+ (h|min)"
+        )
+        with pytest.raises(UserWarning, match=announced + r" at the [\d,]+ steps/s"):
+            model.learn(1000)
+    assert time.time() - start < 30 and model._critic_num_timesteps < 10
+    # A critic in proportion to the run says nothing.
+    small = VADT(dataset=pendulum_dataset, **dict(SMALL, critic_steps=40))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        small.learn(5, log_interval=None)
+
+
+def test_predict_raises_no_warning_in_an_evaluate_policy_loop(vadt):
+    """torch.jit.trace's deprecation notices came out of every first full-window step of an evaluation."""
+    from sb3_adt.common import export
+
+    export._TRACED.pop(vadt.policy, None)  # a fresh trace, as in a new process
+    env = make_vec_env("Pendulum-v1", n_envs=3, env_kwargs=dict(max_episode_steps=12), seed=0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")  # pytest's own filters hide DeprecationWarning
+        evaluate_policy(vadt, env, n_eval_episodes=3)
+    assert [str(w.message) for w in caught] == []
+    assert any(step is not None for step in export._TRACED[vadt.policy].values())  # the traced path ran
+
+
+@pytest.mark.parametrize("algorithm", [IQL, HIQL], ids=lambda a: a.__name__)
+def test_the_mlp_baselines_return_no_state_as_sb3s_mlp_policies(algorithm, pendulum_dataset, minari_root):
+    if algorithm is IQL:
+        model = IQL(dataset=pendulum_dataset, critic_steps=5, batch_size=8, critic_net_arch=[16], seed=0,
+                    policy_kwargs=dict(net_arch=[16]))  # fmt: skip
+        env = make_vec_env("Pendulum-v1", n_envs=2, env_kwargs=dict(max_episode_steps=8), seed=0)
+    else:
+        from sb3_adt.datasets import make_pointmaze_dataset
+        from sb3_adt.datasets.pointmaze import _register_maze_envs
+
+        maze = make_pointmaze_dataset("umaze", n_steps=300, episode_length=50, dataset_id="test/state-umaze-v0")
+        model = HIQL(dataset=maze, critic_steps=5, critic_batch_size=16, batch_size=8, way_steps=5, seed=0,
+                     critic_net_arch=[16], high_level_net_arch=[16], policy_kwargs=dict(net_arch=[16]))  # fmt: skip
+        _register_maze_envs()
+        env = make_vec_env("PointMaze_UMaze-v3", n_envs=2, env_kwargs=dict(max_episode_steps=8), seed=0)
+    model.learn(2, log_interval=None)
+    obs, state = env.reset(), None
+    for t in range(10):
+        action, state = model.predict(obs, state, episode_start=np.array([t == 0] * 2))
+        assert state is None
+        np.testing.assert_array_equal(action, model.predict(obs)[0])  # the observation alone decides
+        obs, *_ = env.step(action)
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=2)
+    assert np.isfinite(mean)

@@ -73,9 +73,16 @@ def test_context_window_and_episode_start(trained):
 
 
 def test_evaluate_policy_with_one_and_four_envs(trained):
-    for n_envs in (1, 4):
-        mean, std = evaluate_policy(trained, make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0), n_eval_episodes=4)
-        assert np.isfinite(mean) and mean < 0
+    """Four envs stepped together give each env the episode it gets alone: the contexts of a batch never mix."""
+    together, lengths = evaluate_policy(trained, make_vec_env("Pendulum-v1", n_envs=4, seed=0), n_eval_episodes=4,
+                                        return_episode_rewards=True)  # fmt: skip
+    # All four episodes end at the 200-step limit on the same step, so they are listed in the envs' order.
+    assert lengths == [200] * 4
+    alone = [evaluate_policy(trained, make_vec_env("Pendulum-v1", n_envs=1, seed=i), n_eval_episodes=1)[0]
+             for i in range(4)]  # fmt: skip
+    np.testing.assert_allclose(together, alone, rtol=1e-4)
+    # The four reset states differ, so the comparison is not between four copies of one episode.
+    assert len(set(np.round(together, 3))) == 4
 
 
 def test_save_load_identical_actions_in_a_fresh_process(trained, tmp_path):
@@ -164,25 +171,40 @@ def test_bad_arguments_are_refused(pendulum_dataset):
         VADT()
 
 
-def test_vadt_beats_a_random_policy(pendulum_dataset):
-    """The learning signal: a few thousand gradient steps on mixed-quality data beat random actions clearly."""
-    th.manual_seed(0)
-    model = VADT(dataset="test/pendulum-mixed-v0", context_len=10, batch_size=64, warmup_steps=100, learning_rate=3e-4,
-                 critic_steps=3000, reward_scale=0.1, policy_kwargs=dict(d_model=64, n_layers=2), seed=0)  # fmt: skip
-    model.learn(1200)
-    venv = make_vec_env("Pendulum-v1", n_envs=4, seed=123)
-    vadt_score, _ = evaluate_policy(model, venv, n_eval_episodes=8)
+def test_vadt_stitches_where_behavior_cloning_of_the_same_data_cannot(minari_root):
+    """
+    The learning signal, on the paper's stitching task: from start a the data holds a -> b -> c (0.1 per step at c)
+    and a -> f (a dead end); only stitching to the second half of d -> b -> e episodes reaches e (1 per step, the
+    return of 13 that the scripted stitched policy gets). V-ADT gets there; behavior cloning of the same data with
+    the same transformer and budget (no prompt, unweighted regression) cannot, and neither can random actions.
+    """
+    from sb3_adt.datasets.stitch import make_stitch_dataset
+
+    dataset = make_stitch_dataset(n_episodes=100, seed=0, dataset_id="test/stitch-learning-v0")
+    common = dict(dataset=dataset, context_len=5, batch_size=64, warmup_steps=50, learning_rate=1e-3, gamma=0.99,
+                  seed=0, policy_kwargs=dict(d_model=32, n_layers=1))  # fmt: skip
+    vadt = VADT(critic_steps=3000, beta=3.0, value_prompt_scale=0.1, expectile=0.9, **common).learn(600)
+    bc = VADT(critic_steps=0, low_level_loss="regression", **{**common, "policy_kwargs": dict(
+        d_model=32, n_layers=1, prompt="none")}).learn(600)  # fmt: skip
+
+    def score(model: VADT) -> float:
+        env = make_vec_env(lambda: dataset.recover_environment(eval_env=True), n_envs=4, seed=1)
+        return float(evaluate_policy(model, env, n_eval_episodes=8)[0])
+
+    # Measured on dataset seeds 0-3: V-ADT 13.0 / 13.0 / 10.1 / 13.0, behavior cloning 0.0 / 0.0 / 0.3 / 0.0.
+    vadt_score, bc_score = score(vadt), score(bc)
+    assert vadt_score > bc_score + 6.5, (vadt_score, bc_score)
     rng = np.random.default_rng(0)
+    env = dataset.recover_environment(eval_env=True)
     random_returns = []
-    env = gym.make("Pendulum-v1")
-    for i in range(8):
-        env.reset(seed=123 + i)
+    for episode in range(8):
+        env.reset(seed=episode)
         ret, done = 0.0, False
         while not done:
-            _, r, term, trunc, _ = env.step(rng.uniform(-2, 2, size=1))
-            ret, done = ret + r, term or trunc
+            _, r, term, trunc, _ = env.step(rng.uniform(-1, 1, size=env.action_space.shape).astype(np.float32))
+            ret, done = ret + float(r), term or trunc
         random_returns.append(ret)
-    assert vadt_score > np.mean(random_returns) + 400, (vadt_score, np.mean(random_returns))
+    assert vadt_score > np.mean(random_returns) + 6.5, (vadt_score, np.mean(random_returns))
 
 
 def test_vadt_on_goal_dict_observations(minari_root):

@@ -109,6 +109,13 @@ def test_absent_dataset_id_says_how_to_get_it(minari_root):
         VADT(dataset=ABSENT)
 
 
+def test_an_env_id_in_the_dataset_argument_says_where_the_env_goes(minari_root):
+    """SB3's habit, VADT("TransformerPolicy", "Pendulum-v1"), reported only a missing Minari dataset."""
+    with pytest.raises(DatasetNotFoundError, match=r"'Pendulum-v1' is a Gymnasium env id, not a Minari dataset.*"
+                                                   r"second argument .* is the dataset.*env goes in env="):  # fmt: skip
+        VADT("TransformerPolicy", "Pendulum-v1")
+
+
 # ---- hyperparameters: checked at construction, before any data is read -------------------------------------
 
 BAD_ARGUMENTS = [

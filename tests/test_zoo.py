@@ -18,15 +18,11 @@ ZOO_KEYS = {"n_timesteps", "policy", "n_envs", "normalize", "env_wrapper", "env_
 
 def test_register_algorithms_adds_them_to_rl_zoo3():
     import rl_zoo3
-    import rl_zoo3.exp_manager
-
-    from sb3_adt.common.evaluation import RewardFeedingEvalCallback
 
     added = register_algorithms()
     assert {"vadt", "dt", "iql"} <= set(added)
     for name, cls in added.items():
         assert rl_zoo3.ALGOS[name] is cls
-    assert rl_zoo3.exp_manager.EvalCallback is RewardFeedingEvalCallback
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=[str(p.relative_to(ZOO_CONFIGS)) for p in CONFIGS])
@@ -103,6 +99,21 @@ def test_the_launcher_runs_at_one_thread_and_evaluates_within_the_budget():
     given = zoo_arguments("train", ["--algo", "vadt", "--env", "Pendulum-v1", "--num-threads", "2", "--eval-freq", "7"])
     assert given.count("--num-threads") == 1 and given.count("--eval-freq") == 1
     assert zoo_arguments("enjoy", ["--algo", "vadt"])[-2:] == ["--num-threads", "1"]
+
+
+def test_an_rl_zoo3_normalize_is_refused_before_training(tmp_path, capsys):
+    """rl-zoo3's normalize: true wraps the env in VecNormalize, whose observations the model normalizes again."""
+    from sb3_adt.zoo.launcher import check_no_normalize, main
+
+    config = tmp_path / "vadt.yml"
+    hyperparams = yaml.safe_load((ZOO_CONFIGS / "cpu" / "vadt.yml").read_text())["Pendulum-v1"]
+    config.write_text(yaml.safe_dump({"Pendulum-v1": {**hyperparams, "normalize": True}}))
+    train = ["train", "--algo", "vadt", "--env", "Pendulum-v1", "-conf", str(config), "-f", str(tmp_path / "logs")]
+    assert main(train) == 2
+    assert "`normalize` in" in capsys.readouterr().err and not (tmp_path / "logs").exists()
+    with pytest.raises(ValueError, match=r"`-params normalize:True` .*VecNormalize.*normalized twice"):
+        check_no_normalize(["--env", "Pendulum-v1", "-params", "batch_size:8", "normalize:True"])
+    check_no_normalize(["--env", "Pendulum-v1", "-params", "normalize:False"])
 
 
 def test_the_configs_ship_inside_the_package():

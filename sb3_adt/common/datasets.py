@@ -9,6 +9,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any, TypeGuard
 
+import gymnasium as gym
 import minari
 import numpy as np
 from gymnasium import spaces
@@ -135,6 +136,14 @@ def load_minari(dataset: str | minari.MinariDataset, download: bool = False) -> 
         raise TypeError(f"dataset must be a Minari dataset id or a minari.MinariDataset, got {type(dataset).__name__}")
     if not download and dataset not in minari.list_local_datasets():
         where = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")
+        if dataset in gym.registry:
+            # SB3's habit, PPO("MlpPolicy", "Pendulum-v1"): here the second argument is the dataset.
+            raise DatasetNotFoundError(
+                f"'{dataset}' is a Gymnasium env id, not a Minari dataset (none of that id is in {where}): the "
+                "second argument of the sb3_adt algorithms is the dataset to learn from, and the env goes in env=, "
+                f"e.g. VADT('TransformerPolicy', dataset='<minari id>', env='{dataset}'). `python -m sb3_adt.datasets "
+                "list` shows the recipes that create a local dataset (pendulum for Pendulum-v1)."
+            )
         raise DatasetNotFoundError(
             f"Minari dataset '{dataset}' is not in the local Minari storage ({where}). "
             f"Download it with `minari download {dataset}` (or `minari.download_dataset('{dataset}')`, or pass "

@@ -149,6 +149,9 @@ def traced_step(
         return cache.get(key)
     with th.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore", th.jit.TracerWarning)
+        # torch (2.13) calls torch.jit.trace deprecated; tracing is this package's choice, kept only where it acts
+        # exactly as the eager step, so the notice would only puzzle a user's evaluate_policy loop.
+        warnings.filterwarnings("ignore", r"`torch\.jit\.trace", DeprecationWarning)
         try:
             step = th.jit.trace(InferenceGraph(policy), inputs, check_trace=False)
             outputs = step(*inputs)

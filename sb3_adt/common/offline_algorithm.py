@@ -6,7 +6,7 @@ import io
 import os
 import pathlib
 from collections.abc import Iterable
-from typing import Any, Literal, TypeVar, cast
+from typing import Any, ClassVar, Literal, TypeVar, cast
 
 import minari
 import numpy as np
@@ -24,9 +24,11 @@ from sb3_adt.common.samplers import SEGMENT_ANCHORS, SegmentSampler, TransitionS
 from sb3_adt.common.training_loop import WARMUP_FRACTION, OfflineTrainingLoop
 from sb3_adt.common.validation import (
     check_choice,
+    check_constructor_keywords,
     check_dataset_spaces,
     check_env_spaces,
     check_keywords,
+    check_not_vec_normalize,
     check_spaces,
     check_training_arguments,
     load_checked_data,
@@ -61,6 +63,12 @@ class OfflineAlgorithm(OfflineTrainingLoop):
         pretraining (``_critic_update``) and of the transformer (or MLP actor): ``True``, ``False``, or ``"auto"``
         (on where :func:`~sb3_adt.common.precision.bf16_is_fast`); what stays fp32 and what it gains are in
         :mod:`sb3_adt.common.precision`
+    :param compile: run the forward pass and loss of every training step (the transformer's and the critic
+        pretraining's) as graphs compiled by ``torch.compile`` (inductor): ``True``, ``False``, or ``"auto"``
+        (compiled only for a run, a critic pretraining or a ``learn``, of at least
+        :data:`~sb3_adt.common.precision.COMPILE_AUTO_MIN_STEPS` steps, where the compile pays). The losses are the
+        eager ones within float rounding and exact resume holds; the compile takes tens of seconds per graph on a
+        CPU, and the gain is measured in BENCHMARKS.md
     :param critic_steps: gradient steps of the critic pretraining
     :param critic_batch_size: critic minibatch size (transitions)
     :param reward_scale: critic rewards are ``reward * reward_scale + reward_shift``
@@ -81,6 +89,14 @@ class OfflineAlgorithm(OfflineTrainingLoop):
     policy_class: type[HierarchicalTransformerPolicy]
     # Policy arguments that rebuild the layout of a zip saved by an older sb3_adt (set by ``load``, saved again).
     _legacy_policy_kwargs: dict[str, Any] = {}
+    #: The arguments of a related algorithm that this one refuses, with the reason (IQL takes no ``context_len``).
+    _refused_arguments: ClassVar[dict[str, str]] = {}
+
+    def __new__(cls: type[SelfOfflineAlgorithm], *args: Any, **kwargs: Any) -> SelfOfflineAlgorithm:
+        # Python's error for a misspelled keyword names only "__init__()" and no valid name; this one names the
+        # algorithm and the closest argument, before anything is built.
+        check_constructor_keywords(cls, kwargs, cls._refused_arguments)
+        return super().__new__(cls)
 
     def __init__(
         self,
@@ -93,6 +109,7 @@ class OfflineAlgorithm(OfflineTrainingLoop):
         warmup_steps: int = 10_000,
         max_grad_norm: float = 0.25,
         bf16: bool | Literal["auto"] = False,
+        compile: bool | Literal["auto"] = False,
         critic_steps: int = 1_000_000,
         critic_batch_size: int = 256,
         reward_scale: float = 1.0,
@@ -114,6 +131,8 @@ class OfflineAlgorithm(OfflineTrainingLoop):
         )  # fmt: skip
         policy_class = self._get_policy_from_name(policy) if isinstance(policy, str) else policy
         check_choice("segment_anchor", segment_anchor, SEGMENT_ANCHORS)
+        if compile not in (True, False, "auto"):
+            raise ValueError(f"compile must be True, False or 'auto', got {compile!r}")
         check_keywords("policy_kwargs", policy_kwargs or {}, policy_class)
         data = load_checked_data(dataset, download, context_len)
         super().__init__(
@@ -137,6 +156,7 @@ class OfflineAlgorithm(OfflineTrainingLoop):
         self.warmup_steps = warmup_steps
         self.max_grad_norm = max_grad_norm
         self.bf16 = bf16
+        self.compile = compile
         self.critic_steps = critic_steps
         self.critic_batch_size = critic_batch_size
         self.reward_scale = reward_scale
@@ -149,7 +169,9 @@ class OfflineAlgorithm(OfflineTrainingLoop):
             check_spaces(self.env.observation_space, self.env.action_space, "The env")
         if data is not None:
             self.dataset_id = data.dataset_id
-            self.max_timestep = int(data.episode_lengths.max()) + 1
+            # One row per timestep the data holds (0 .. longest episode - 1): a step past the data is clamped onto
+            # the last of them, a row that trains, rather than onto an extra row that no segment reaches.
+            self.max_timestep = int(data.episode_lengths.max())
             if self.env is not None:
                 check_env_spaces(self.env, data.observation_space, data.action_space)
             self.observation_space, self.action_space = data.observation_space, data.action_space
@@ -192,7 +214,15 @@ class OfflineAlgorithm(OfflineTrainingLoop):
         self.policy.set_state_normalization(*data.state_stats(self.policy.state_keys))
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "data", "_segment_sampler", "_critic_sampler", "_pending_rng_state"]
+        return [
+            *super()._excluded_save_params(),
+            "data",
+            "_segment_sampler",
+            "_critic_sampler",
+            "_pending_rng_state",
+            "_critic_announce",
+            "_compiled_actor_loss",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer", *self._critic_optimizer_names()], []
@@ -202,6 +232,8 @@ class OfflineAlgorithm(OfflineTrainingLoop):
 
     @staticmethod
     def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        # Every way in (the constructor's env=, set_env, load(env=)) comes here.
+        check_not_vec_normalize(env)
         # SB3's vectorized envs refuse nested dicts: a single env with nested goals (Kitchen) gets the flattening
         # that its dataset got; a VecEnv must have been made with it.
         return BaseAlgorithm._wrap_env(flatten_nested_goals(env), verbose, monitor_wrapper)

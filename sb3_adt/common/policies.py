@@ -17,7 +17,8 @@ from sb3_adt.common.datasets import STATE_KEYS, check_state_keys, is_goal_space,
 from sb3_adt.common.optim import make_optimizer
 from sb3_adt.common.prompts import HighLevelPolicy
 from sb3_adt.common.transformer import CausalTransformer
-from sb3_adt.common.validation import check_range
+from sb3_adt.common.validation import check_finite_observations, check_range
+from sb3_adt.common.wrappers import flatten_goal_part
 
 
 class _RewardPrompt(Protocol):
@@ -306,7 +307,10 @@ class HierarchicalTransformerPolicy(BasePolicy):
                     f"predict() got an observation dict with keys {sorted(observation)}, but the observation space "
                     f"has keys {sorted(space.spaces)}."
                 )
-            arrays = {key: np.asarray(observation[key], dtype=np.float32) for key in space.spaces}
+            # A nested dict (Kitchen's raw goals) is flattened as FlattenGoalDict and its dataset flattened it.
+            arrays = {key: flatten_goal_part(value, int(np.prod(space[key].shape or ())), f"observation[{key!r}]")
+                      if isinstance(value := observation[key], dict) else np.asarray(value, dtype=np.float32)
+                      for key in space.spaces}  # fmt: skip
             batched = {key: self._batch_dims(arrays[key], space[key], f"observation[{key!r}]") for key in arrays}
             if len(set(batched.values())) > 1:
                 shapes = ", ".join(f"{key} {array.shape}" for key, array in arrays.items())
@@ -315,6 +319,7 @@ class HierarchicalTransformerPolicy(BasePolicy):
                     "hold one observation, or a batch of the same n_envs."
                 )
             n = next(iter(batched.values()))
+            check_finite_observations(arrays, n or 1)
             obs = {key: th.as_tensor(array, device=device).reshape(n or 1, *cast(tuple[int, ...], space[key].shape))
                    for key, array in arrays.items()}  # fmt: skip
         else:
@@ -322,6 +327,7 @@ class HierarchicalTransformerPolicy(BasePolicy):
                 raise ValueError(f"predict() got a dict observation, but the observation space is {space}.")
             array = np.asarray(observation, dtype=np.float32)
             n = self._batch_dims(array, space, "the observation")
+            check_finite_observations({"": array}, n or 1)
             obs = th.as_tensor(array, device=device).reshape(n or 1, *cast(tuple[int, ...], space.shape))
         return obs, n or 1, n is not None
 
@@ -422,7 +428,10 @@ class HierarchicalTransformerPolicy(BasePolicy):
         <sb3_adt.common.transformer.CausalTransformer.predict_last>`: the action equals that of the training
         forward on the same window, up to float rounding.
 
-        :param observation: one observation or a batch from a VecEnv (dicts for goal envs)
+        :param observation: one observation or a batch from a VecEnv (dicts for goal envs; a nested goal dict, as
+            ``FrankaKitchen-v1`` returns, is flattened as :class:`~sb3_adt.common.wrappers.FlattenGoalDict` does).
+            A NaN or inf in it is refused with an error naming the env: kept in the context it would make every
+            later action of that env NaN.
         :param state: the context returned by the previous call of this model's ``predict`` (None at the start).
             Like RecurrentPPO's LSTM state, it must be passed back: ``action, _ = model.predict(obs)`` in a loop
             acts with a context of one step, which a warning says once per policy.

@@ -1,18 +1,33 @@
 """
-Where bfloat16 pays: whether a device runs bf16 matmuls natively (``bf16="auto"`` of the algorithms).
+Where bfloat16 and ``torch.compile`` pay: ``bf16="auto"`` and ``compile="auto"`` of the algorithms.
 
 With ``bf16`` on, the forward passes of every training step run under bfloat16 autocast, those of the critic
 pretraining (``_critic_update``) and of the transformer (or MLP actor). The weights, the optimizers, the output
 layers of the critics and MLP actors, the targets and every loss stay fp32; relabeling the dataset (prompts,
 advantages, weights) runs in fp32 (even inside a caller's autocast region) and ``predict`` ignores ``bf16``. On a
 CPU with AMX the transformer step is about 1.6x faster, the HIQL critic step 1.6x, the IQL critic step 1.1-1.25x;
-on CPUs without native bf16 all are slower. ``tests/test_speed.py`` checks that V-ADT learns as well with it as
-without.
+an AMD EPYC with AVX-512 BF16 (Zen 4) gains too (BENCHMARKS.md); on CPUs without native bf16 (Zen 3, AVX2 only)
+all are slower. ``tests/test_speed.py`` checks that V-ADT learns as well
+with it as without. The figures are in BENCHMARKS.md.
+
+With ``compile`` on, the forward pass and loss of each training step (the transformer's, and the critics' losses)
+run as graphs compiled by ``torch.compile`` (inductor); backward, clipping and the optimizers stay as they are.
+The compile costs tens of seconds per graph on a CPU, once per process, and gains little per step at the ``cpu``
+suite's shapes (BENCHMARKS.md), so ``"auto"`` compiles only runs of at least :data:`COMPILE_AUTO_MIN_STEPS` steps.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any, Literal, TypeVar
+
 import torch as th
+
+#: ``compile="auto"`` compiles a run (the critic pretraining, or one ``learn``) of at least this many steps: at the
+#: gain measured in BENCHMARKS.md, a compile of tens of seconds pays back only after tens of thousands of steps.
+COMPILE_AUTO_MIN_STEPS = 100_000
+
+F = TypeVar("F", bound=Callable[..., Any])
 
 
 def bf16_is_fast(device: th.device | str) -> bool:
@@ -28,3 +43,41 @@ def bf16_is_fast(device: th.device | str) -> bool:
         checks = (getattr(th.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
         return any(check is not None and check() for check in checks)
     return False
+
+
+def bf16_choice(device: th.device | str) -> tuple[bool, str]:
+    """
+    What ``bf16="auto"`` picks on ``device``, and why (a sentence for the log).
+
+    :param device: the model's device
+    """
+    device = th.device(device)
+    fast = bf16_is_fast(device)
+    if device.type == "cpu":
+        units = [
+            label
+            for name, label in (("_is_amx_tile_supported", "AMX"), ("_is_avx512_bf16_supported", "AVX-512 BF16"))
+            if getattr(th.cpu, name, lambda: False)()
+        ]
+        why = f"this CPU has {' and '.join(units)}" if units else "this CPU has neither AMX nor AVX-512 BF16"
+    else:
+        why = f"{device.type} device {'with' if fast else 'without'} native bf16"
+    return fast, f"bf16='auto' chose {'bf16' if fast else 'fp32'}: {why}"
+
+
+def compile_enabled(compile: bool | Literal["auto"], steps: int) -> bool:
+    """
+    Whether a run of ``steps`` gradient steps runs compiled: ``compile`` itself, or with ``"auto"`` whether the run
+    is long enough for the compile to pay (:data:`COMPILE_AUTO_MIN_STEPS`).
+    """
+    return steps >= COMPILE_AUTO_MIN_STEPS if compile == "auto" else bool(compile)
+
+
+def compiled(fn: F) -> F:
+    """
+    ``torch.compile(fn)`` as the training steps use it. ``fallback_random`` keeps dropout's masks on torch's
+    generator, drawn as in eager mode: the compiled step gives the eager losses and exact resume holds
+    (inductor's own random kernels were also slower on CPU). ``dynamic=False``: a run's batch shapes never change,
+    and a static graph is the faster one.
+    """
+    return th.compile(fn, dynamic=False, options={"fallback_random": True})  # type: ignore[return-value]

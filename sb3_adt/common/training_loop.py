@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any, Literal, TypeVar
 
@@ -23,13 +24,39 @@ from stable_baselines3.common.utils import configure_logger
 from sb3_adt.common import callbacks, save_util
 from sb3_adt.common.losses import weighted_regression
 from sb3_adt.common.policies import HierarchicalTransformerPolicy
-from sb3_adt.common.precision import bf16_is_fast
+from sb3_adt.common.precision import bf16_choice, bf16_is_fast, compile_enabled, compiled
 from sb3_adt.common.samplers import SegmentSampler, TransitionSampler
 
 #: The longest warm-up, as a share of the steps that a ``learn`` call ends at.
 WARMUP_FRACTION = 0.1
+#: ``learn`` warns when the critic pretraining still to run is more than this many times its transformer steps.
+CRITIC_BUDGET_RATIO = 10
+#: The critic steps timed (after a first one, which allocates) for the warning's estimate.
+CRITIC_TIMED_STEPS = 5
+#: ... and only when that estimate is at least this long (a critic of seconds before a short run is no surprise).
+CRITIC_NOTICE_SECONDS = 30.0
+
+
+def _duration(seconds: float) -> str:
+    if seconds >= 3600:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 60:.0f} min" if seconds >= 60 else f"{seconds:.0f} s"
+
 
 SelfOfflineTrainingLoop = TypeVar("SelfOfflineTrainingLoop", bound="OfflineTrainingLoop")
+
+
+def actor_loss(
+    actor: th.nn.Module,
+    batch: Any,
+    device_type: str,
+    bf16: bool,
+    self_normalize: bool,
+) -> th.Tensor:
+    """The transformer's (or MLP actor's) forward pass under autocast and its fp32 weighted regression loss."""
+    with th.autocast(device_type=device_type, dtype=th.bfloat16, enabled=bf16):
+        pred = actor(batch.prompts, batch.states, batch.actions, batch.timesteps)
+    return weighted_regression(pred.float(), batch.actions, batch.weights, batch.masks, self_normalize=self_normalize)
 
 
 class OfflineTrainingLoop(BaseAlgorithm):
@@ -46,11 +73,18 @@ class OfflineTrainingLoop(BaseAlgorithm):
     warmup_steps: int
     max_grad_norm: float
     bf16: bool | Literal["auto"]
+    # Set by the constructor; the class default is for zips saved before the option.
+    compile: bool | Literal["auto"] = False
+    # ``actor_loss`` compiled, while a ``learn`` runs compiled (see ``compile``).
+    _compiled_actor_loss: Callable[..., th.Tensor] | None = None
     _segment_sampler: SegmentSampler | None
     # The random state read by ``load``, applied by the next ``learn`` (see _get_rng_state).
     _pending_rng_state: dict | None = None
     # The critic's sampler while ``pretrain_critic`` runs (its state is saved by a checkpoint taken then).
     _critic_sampler: Any = None
+    # The transformer steps of the ``learn`` that runs the pretraining, set when the critic dwarfs them (a warning
+    # then says how long the critic takes, timed on its first steps).
+    _critic_announce: int | None = None
     # The AWR algorithms take it as an argument (see weighted_regression); DT's weights are all one.
     self_normalize_weights: bool = False
 
@@ -120,10 +154,20 @@ class OfflineTrainingLoop(BaseAlgorithm):
         start = time.time()
         log_every = max(1, self.critic_steps // 20)
         self._critic_sampler = sampler
+        critic = getattr(self.policy, "critic", None)
+        compile_critic = hasattr(critic, "set_compiled") and compile_enabled(self.compile, self.critic_steps - first)
+        if compile_critic:
+            critic.set_compiled(True)  # type: ignore[union-attr]
+        announce, self._critic_announce, timed_from = self._critic_announce, None, 0.0
         try:
             for step in steps:
                 logs = self._critic_update(sampler)
                 self._critic_num_timesteps += 1
+                if announce is not None and step == first:
+                    timed_from = self._synchronized_time()
+                elif announce is not None and step == first + CRITIC_TIMED_STEPS:
+                    rate = CRITIC_TIMED_STEPS / max(self._synchronized_time() - timed_from, 1e-9)
+                    self._warn_critic_budget(self.critic_steps - first, announce, rate)
                 if (step + 1) % log_every == 0 or step + 1 == self.critic_steps:
                     # The critics return tensors: only logged steps wait for the device.
                     for key, value in logs.items():
@@ -137,8 +181,28 @@ class OfflineTrainingLoop(BaseAlgorithm):
                     checkpoint(self)
         finally:
             self._critic_sampler = None
+            if compile_critic:
+                critic.set_compiled(False)  # type: ignore[union-attr]
         self.critic_pretrained = True
         self._segment_sampler = None
+
+    def _synchronized_time(self) -> float:
+        if self.device.type == "cuda":
+            th.cuda.synchronize(self.device)  # the critic's steps are queued, not done, when they return
+        return time.perf_counter()
+
+    def _warn_critic_budget(self, critic_steps: int, transformer_steps: int, rate: float) -> None:
+        """Say, at every verbosity, that a pretraining of ``critic_steps`` at ``rate`` steps/s comes first."""
+        if critic_steps / rate < CRITIC_NOTICE_SECONDS:
+            return
+        warnings.warn(
+            f"{type(self).__name__}.learn({transformer_steps}) first pretrains the critic for {critic_steps:,} "
+            f"gradient steps (critic_steps={self.critic_steps:,}), about {_duration(critic_steps / rate)} at the "
+            f"{rate:,.0f} steps/s of its first steps, before the {transformer_steps:,} transformer steps asked for. "
+            f"The pretraining runs once, in the first learn; for a shorter one pass critic_steps=... to "
+            f"{type(self).__name__}(...).",
+            stacklevel=4,
+        )
 
     @property
     def warmup_length(self) -> int:
@@ -172,11 +236,8 @@ class OfflineTrainingLoop(BaseAlgorithm):
         assert self._segment_sampler is not None
         self.policy.set_training_mode(True)
         batch = self._segment_sampler.sample(self.batch_size)
-        with th.autocast(device_type=self.device.type, dtype=th.bfloat16, enabled=self.bf16_enabled):
-            pred = self.policy.transformer(batch.prompts, batch.states, batch.actions, batch.timesteps)
-        loss = weighted_regression(
-            pred.float(), batch.actions, batch.weights, batch.masks, self_normalize=self.self_normalize_weights
-        )
+        loss_fn = self._compiled_actor_loss or actor_loss
+        loss = loss_fn(self.policy.transformer, batch, self.device.type, self.bf16_enabled, self.self_normalize_weights)
         lr = self._update_learning_rate_warmup()
         self.policy.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -231,9 +292,15 @@ class OfflineTrainingLoop(BaseAlgorithm):
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name or type(self).__name__, progress_bar
         )
+        if self.bf16 == "auto":
+            self.logger.log(bf16_choice(self.device)[1])
         # A loaded model continues from its saved random state, whatever ran since load (a model saved before or
         # during its critic pretraining: from there, by pretrain_critic).
         if not self.critic_pretrained:
+            # SB3's learn(n) bounds the run by n: a critic that dwarfs n is announced, with its time, at once.
+            critic_left, steps = self.critic_steps - self._critic_num_timesteps, total_timesteps - self.num_timesteps
+            if critic_left > max(CRITIC_BUDGET_RATIO * steps, CRITIC_TIMED_STEPS):
+                self._critic_announce = steps
             self.pretrain_critic(progress_bar)
         resumed, self._pending_rng_state = self._pending_rng_state, None
         if resumed is not None:
@@ -242,6 +309,13 @@ class OfflineTrainingLoop(BaseAlgorithm):
             self._segment_sampler = self._make_segment_sampler()
             if resumed is not None and resumed.get("segment_sampler") is not None:
                 self._segment_sampler.set_rng_state(resumed["segment_sampler"])
+        run_compiled = compile_enabled(self.compile, total_timesteps - self.num_timesteps)
+        self._compiled_actor_loss = compiled(actor_loss) if run_compiled else None
+        if self.compile == "auto":
+            self.logger.log(
+                f"compile='auto': the {total_timesteps - self.num_timesteps:,}-step run "
+                f"{'runs compiled' if run_compiled else 'runs eagerly (too short for the compile to pay)'}"
+            )
         # Callbacks and time/fps start after the critic, so that they measure the transformer alone.
         self.start_time = time.time_ns()
         callback.on_training_start(locals(), globals())
@@ -255,4 +329,5 @@ class OfflineTrainingLoop(BaseAlgorithm):
             if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval == 0:
                 callbacks.dump_logs(self, logs)
         callback.on_training_end()
+        self._compiled_actor_loss = None
         return self

@@ -155,6 +155,75 @@ def check_keywords(name: str, given: Iterable[str], cls: type, fixed: Iterable[s
             raise ValueError(f"{name} has an unknown key {key!r} for {cls.__name__}.{hint} Valid keys: {valid}.")
 
 
+def check_constructor_keywords(cls: type, given: dict[str, Any], refused: dict[str, str]) -> None:
+    """
+    Raise for a keyword that ``cls(...)`` does not take, naming the algorithm and the closest valid keyword (where
+    Python's own error names only ``__init__``), or, for the arguments of a related algorithm that do not apply to
+    ``cls``, saying why.
+
+    :param cls: the algorithm class being built
+    :param given: the keyword arguments of the call
+    :param refused: keyword -> why ``cls`` does not take it
+    """
+    import difflib
+
+    valid = sorted(accepted_arguments(cls) - {"_init_setup_model"})
+    for key, value in given.items():
+        if key in valid or key == "_init_setup_model":
+            continue
+        if key in refused:
+            raise ValueError(f"{cls.__name__} does not take {key}={value!r}: {refused[key]}")
+        close = difflib.get_close_matches(key, valid, n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise TypeError(
+            f"{cls.__name__}() got an unexpected keyword argument {key!r}.{hint} "
+            f"See help({cls.__name__}) for its arguments."
+        )
+
+
+def check_not_vec_normalize(env: Any) -> None:
+    """
+    Refuse an env wrapped in SB3's ``VecNormalize``: the model normalizes observations with its dataset's statistics
+    itself, so normalized observations would be normalized twice (and DT's return-to-go would be decremented by
+    normalized rewards), with wrong actions and no error.
+    """
+    from stable_baselines3.common.vec_env import VecEnv, VecNormalize, unwrap_vec_normalize
+
+    wrapper = unwrap_vec_normalize(env) if isinstance(env, VecEnv) else None
+    if not isinstance(wrapper, VecNormalize) or not (wrapper.norm_obs or wrapper.norm_reward):
+        return
+    raise ValueError(
+        "The env is wrapped in VecNormalize, but sb3_adt models normalize observations themselves with the "
+        "statistics of their dataset (saved with the model): VecNormalize would normalize them a second time, "
+        "with other statistics, and the model would act on wrong inputs. Pass the VecEnv without VecNormalize "
+        "(its .venv); with rl-zoo3, remove `normalize: true` from the config."
+    )
+
+
+def check_finite_observations(parts: dict[str, np.ndarray], n_envs: int) -> None:
+    """
+    Refuse an observation with NaN or inf, naming the envs and parts that hold one: in the context it would make
+    every later action of its env NaN (the next observations attend to it), silently.
+
+    :param parts: the observation's arrays (one per goal dict key; the key ``""`` for a Box observation)
+    :param n_envs: the number of envs of the batch
+    """
+    bad, where = np.zeros(n_envs, dtype=bool), []
+    for key, array in parts.items():
+        rows = ~np.isfinite(array.reshape(n_envs, -1)).all(axis=1)
+        if rows.any():
+            bad |= rows
+            where.append(f"observation[{key!r}]" if key else "the observation")
+    if bad.any():
+        envs = np.flatnonzero(bad).tolist()
+        raise ValueError(
+            f"predict() got a non-finite value (NaN or inf) in {' and '.join(where)} of env "
+            f"{', '.join(map(str, envs))}. It would enter that env's context and make every later action NaN, so "
+            "it is refused: find what makes the env return it (or replace it before predict), and start that env's "
+            "next episode with episode_start=True."
+        )
+
+
 def check_action_space(action_space: spaces.Space, source: str) -> None:
     """Refuse actions that the transformer, which regresses bounded continuous actions, cannot take."""
     if not isinstance(action_space, spaces.Box):

@@ -6,6 +6,7 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import minari
+import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_adt.common.datasets import flatten_goal_space, is_nested_goal_space, load_minari
@@ -55,6 +56,29 @@ class FlattenGoalDict(gym.ObservationWrapper):
         return flat
 
 
+def flatten_goal_part(value: dict[str, Any], size: int, name: str) -> np.ndarray:
+    """
+    One nested part of a goal dict observation (Kitchen's ``desired_goal``: a Box per task) as the flat array that
+    :class:`FlattenGoalDict` gives: the leaves in the order of their sorted keys (gymnasium's), each in C order.
+    A batch of such dicts (each leaf with a leading n_envs axis) gives an (n_envs, size) array.
+
+    :param value: the nested dict (of one observation or of a batch)
+    :param size: the flat part's size in the model's observation space
+    :param name: the part's name, for the error
+    """
+    leaves = [np.asarray(value[key], dtype=np.float32) for key in sorted(value)]
+    if sum(leaf.size for leaf in leaves) == size:
+        return np.concatenate([leaf.ravel() for leaf in leaves])
+    n = {len(leaf) if leaf.ndim else 0 for leaf in leaves}
+    if len(n) == 1 and (n_envs := n.pop()) > 0 and sum(leaf.size for leaf in leaves) == n_envs * size:
+        return np.concatenate([leaf.reshape(n_envs, -1) for leaf in leaves], axis=1)
+    raise ValueError(
+        f"predict() got a nested dict for {name} with {sum(leaf.size for leaf in leaves)} values, which does not "
+        f"flatten to the model's {size}: wrap the env in sb3_adt.common.wrappers.FlattenGoalDict (the flattening "
+        "its dataset got) and pass its observations."
+    )
+
+
 def flatten_nested_goals(env: gym.Env | VecEnv) -> gym.Env | VecEnv:
     """
     ``env`` as SB3's vectorized envs take it, which refuse nested dicts: a single env with nested goal dicts
@@ -82,9 +106,16 @@ def recover_env(dataset: str | minari.MinariDataset, eval_env: bool = True, **kw
     ``FrankaKitchen-v1`` (the Kitchen datasets) of gymnasium-robotics 1.4 cannot be made with mujoco >= 3.12; that is
     an error naming the versions that work (``pip install 'sb3_adt[kitchen]'``), not an assertion deep inside it.
 
+    Success and normalized scores need different envs. The maze datasets record a continuing task
+    (``continuing_task=True``): the episode runs on at the goal until the time limit, so ``info["is_success"]`` at
+    its end is only where the agent was then. For a success rate pass ``continuing_task=False``, which ends the
+    episode at the goal (``recover_env(dataset, continuing_task=False)``). For ``minari.get_normalized_score`` keep
+    the env as recorded: the reference scores were measured on it.
+
     :param dataset: a Minari dataset id or a ``MinariDataset``
     :param eval_env: the dataset's evaluation env (its data env when it has none)
-    :param kwargs: passed to ``recover_environment`` (e.g. ``render_mode``)
+    :param kwargs: passed to ``recover_environment`` and on to ``gym.make`` (e.g. ``render_mode``,
+        ``continuing_task=False``, ``max_episode_steps``)
     """
     ds = load_minari(dataset)
     spec = ds.spec.env_spec

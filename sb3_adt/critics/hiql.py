@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import functools
+from collections.abc import Callable
+from typing import Any
 
 import torch as th
 from torch import nn
@@ -12,7 +14,7 @@ from sb3_adt.common.losses import awr_weights
 from sb3_adt.common.optim import make_optimizer
 from sb3_adt.common.samplers import GoalBatch
 from sb3_adt.common.validation import check_int, check_learning_rate, check_net_arch, check_positive, check_range
-from sb3_adt.critics.iql import bf16_autocast, mlp, soft_update
+from sb3_adt.critics.iql import bf16_autocast, compiled_losses, mlp, soft_update
 
 
 class GaussianSubgoalPolicy(nn.Module):
@@ -115,6 +117,7 @@ class HIQLCritic(nn.Module):
         self.high_level_policy = GaussianSubgoalPolicy(observation_dim, goal_dim, subgoal_dim, high_level_net_arch)
         self.value_optimizer = make_optimizer(th.optim.Adam, self.v_nets.parameters(), lr=learning_rate)
         self.high_level_optimizer = make_optimizer(th.optim.Adam, self.high_level_policy.parameters(), lr=learning_rate)
+        self._compiled: dict[str, Callable[..., Any]] | None = None
 
     @staticmethod
     def _heads(nets: nn.ModuleList, observations: th.Tensor, goals: th.Tensor) -> th.Tensor:
@@ -131,6 +134,66 @@ class HIQLCritic(nn.Module):
         """The high-level policy's k-step jump pi_h(s, g) (its mean), in the prompt space."""
         return self.high_level_policy(observations, goals)
 
+    def set_compiled(self, enabled: bool) -> None:
+        """
+        Run the forward passes and losses of ``train_step`` as graphs compiled by ``torch.compile`` (inductor), or
+        eagerly again; the optimizer steps and the target update stay eager (see
+        :func:`~sb3_adt.critics.iql.compiled_losses`).
+
+        :param enabled: compile (once, at the first step) or not
+        """
+        self._compiled = compiled_losses(self, ("_value_loss", "_high_level_loss")) if enabled else None
+
+    def _value_loss(
+        self,
+        observations: th.Tensor,
+        next_observations: th.Tensor,
+        goals: th.Tensor,
+        rewards: th.Tensor,
+        masks: th.Tensor,
+        bf16: bool,
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """The sum over the twin heads of their expectile losses, and the first head's mean value (detached)."""
+        autocast = functools.partial(bf16_autocast, observations.device, bf16)
+        n = len(observations)
+        with th.no_grad():
+            with autocast():
+                # s' and s through the target heads in one pass.
+                both = self._heads(self.v_targets, th.cat([next_observations, observations]), th.cat([goals, goals]))
+            next_v, here_v = both.float().split(n, dim=1)
+            target_v = here_v.mean(0)
+            discount = self.gamma * masks
+            advantage = rewards + discount * next_v.min(0).values - target_v
+            targets = rewards + discount * next_v
+        # Both heads are weighted by the sign of the shared target advantage, not by their own error (HIQL).
+        weight = th.where(advantage >= 0, self.expectile, 1.0 - self.expectile)
+        with autocast():
+            heads = self._heads(self.v_nets, observations, goals).float()
+        # The sum over the two heads of their weighted mean squared errors.
+        return (weight * (targets - heads).pow(2)).mean(-1).sum(), heads[0].detach().mean()
+
+    def _high_level_loss(
+        self,
+        observations: th.Tensor,
+        subgoal_observations: th.Tensor,
+        high_goals: th.Tensor,
+        subgoal_targets: th.Tensor,
+        bf16: bool,
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """The high-level policy's advantage-weighted log-likelihood loss, and its weights' mean."""
+        autocast = functools.partial(bf16_autocast, observations.device, bf16)
+        n = len(observations)
+        with th.no_grad():
+            with autocast():
+                both = self._heads(
+                    self.v_nets, th.cat([subgoal_observations, observations]), th.cat([high_goals, high_goals])
+                )
+            sub_v, here_v = both.float().split(n, dim=1)
+            weights = awr_weights(sub_v.mean(0) - here_v.mean(0), self.high_level_beta, self.weight_clip)
+        with autocast():
+            log_prob = self.high_level_policy.log_prob(observations, high_goals, subgoal_targets)
+        return -(weights * log_prob.float()).mean(), weights.mean()
+
     def train_step(self, batch: GoalBatch, bf16: bool = False) -> dict[str, th.Tensor]:
         """
         One gradient step of the value, the target update, then one step of the high-level policy.
@@ -139,47 +202,26 @@ class HIQLCritic(nn.Module):
         :param bf16: run the forward passes under bfloat16 autocast. The weights, the optimizer states, the output
             layers (:func:`~sb3_adt.critics.iql.fp32_output`), the targets, the AWR weights and the losses stay fp32.
         """
-        autocast = functools.partial(bf16_autocast, batch.observations.device, bf16)
-        n = len(batch.observations)
-        goals2 = th.cat([batch.goals, batch.goals])
-        with th.no_grad():
-            with autocast():
-                # s' and s through the target heads in one pass.
-                both = self._heads(self.v_targets, th.cat([batch.next_observations, batch.observations]), goals2)
-            next_v, here_v = both.float().split(n, dim=1)
-            target_v = here_v.mean(0)
-            discount = self.gamma * batch.masks
-            advantage = batch.rewards + discount * next_v.min(0).values - target_v
-            targets = batch.rewards + discount * next_v
-        # Both heads are weighted by the sign of the shared target advantage, not by their own error (HIQL).
-        weight = th.where(advantage >= 0, self.expectile, 1.0 - self.expectile)
-        with autocast():
-            heads = self._heads(self.v_nets, batch.observations, batch.goals).float()
-        # The sum over the two heads of their weighted mean squared errors.
-        value_loss = (weight * (targets - heads).pow(2)).mean(-1).sum()
+        losses = self._compiled or {"_value_loss": self._value_loss, "_high_level_loss": self._high_level_loss}
+        value_loss, v_mean = losses["_value_loss"](
+            batch.observations, batch.next_observations, batch.goals, batch.rewards, batch.masks, bf16
+        )
         self.value_optimizer.zero_grad(set_to_none=True)
         value_loss.backward()
         self.value_optimizer.step()
         soft_update(self.v_nets, self.v_targets, self.polyak)
 
-        high_goals, high_goals2 = batch.goals, goals2
-        if batch.high_goals is not None:
-            high_goals, high_goals2 = batch.high_goals, th.cat([batch.high_goals, batch.high_goals])
-        with th.no_grad():
-            with autocast():
-                observations = th.cat([batch.subgoal_observations, batch.observations])
-                both = self._heads(self.v_nets, observations, high_goals2)
-            sub_v, here_v = both.float().split(n, dim=1)
-            weights = awr_weights(sub_v.mean(0) - here_v.mean(0), self.high_level_beta, self.weight_clip)
-        with autocast():
-            log_prob = self.high_level_policy.log_prob(batch.observations, high_goals, batch.subgoal_targets)
-        high_level_loss = -(weights * log_prob.float()).mean()
+        # The high-level weights take the value after its step.
+        high_goals = batch.goals if batch.high_goals is None else batch.high_goals
+        high_level_loss, weight_mean = losses["_high_level_loss"](
+            batch.observations, batch.subgoal_observations, high_goals, batch.subgoal_targets, bf16
+        )
         self.high_level_optimizer.zero_grad(set_to_none=True)
         high_level_loss.backward()
         self.high_level_optimizer.step()
         return {
             "value_loss": value_loss.detach() / 2,
-            "v_mean": heads[0].detach().mean(),
+            "v_mean": v_mean,
             "high_level_loss": high_level_loss.detach(),
-            "high_level_weight_mean": weights.mean(),
+            "high_level_weight_mean": weight_mean,
         }

@@ -7,6 +7,7 @@ import copy
 import functools
 import math
 from collections.abc import Callable
+from typing import Any
 
 import torch as th
 import torch.nn.functional as F
@@ -14,6 +15,7 @@ from stable_baselines3.common.torch_layers import create_mlp
 from torch import nn
 
 from sb3_adt.common.optim import make_optimizer
+from sb3_adt.common.precision import compiled
 from sb3_adt.common.samplers import TransitionBatch
 from sb3_adt.common.validation import check_int, check_learning_rate, check_net_arch, check_range
 
@@ -147,6 +149,12 @@ class EnsembleMLP(nn.Module):
         return h.reshape(self.n_members, *lead, -1)
 
 
+def compiled_losses(module: nn.Module, names: tuple[str, ...]) -> dict[str, Callable[..., Any]]:
+    """The methods ``names`` of ``module`` (a critic's forward passes and losses), each compiled by
+    :func:`~sb3_adt.common.precision.compiled`."""
+    return {name: compiled(getattr(module, name)) for name in names}
+
+
 @th.no_grad()
 def soft_update(online: nn.Module, target: nn.Module, polyak: float) -> None:
     """Polyak averaging ``target <- (1 - polyak) * target + polyak * online``, one multi-tensor lerp for all."""
@@ -196,6 +204,7 @@ class IQLCritic(nn.Module):
         self.v_net = mlp(state_dim, 1, net_arch)
         self.q_optimizer = make_optimizer(th.optim.Adam, self.q_nets.parameters(), lr=learning_rate)
         self.v_optimizer = make_optimizer(th.optim.Adam, self.v_net.parameters(), lr=learning_rate)
+        self._compiled: dict[str, Callable[..., Any]] | None = None
 
     def upgrade_q_optimizer_state(self, state: dict) -> dict:
         """
@@ -232,6 +241,42 @@ class IQLCritic(nn.Module):
         """A(s, a) = Q(s, a) - V(s), on unscaled values."""
         return self.q_value(states, actions) - self.value(states)
 
+    def set_compiled(self, enabled: bool) -> None:
+        """
+        Run the forward passes and losses of ``train_step`` as graphs compiled by ``torch.compile`` (inductor), or
+        eagerly again. The optimizer steps and the target update stay eager; see :func:`compiled_losses`.
+
+        :param enabled: compile (once, at the first step) or not
+        """
+        self._compiled = compiled_losses(self, ("_v_loss", "_q_loss")) if enabled else None
+
+    def _v_loss(self, states: th.Tensor, actions: th.Tensor, bf16: bool) -> tuple[th.Tensor, th.Tensor]:
+        """IQL's expectile loss of V towards the target twin Q, and V (detached)."""
+        autocast = functools.partial(bf16_autocast, states.device, bf16)
+        with th.no_grad(), autocast():
+            target_q = self.q_value(states, actions).float()
+        with autocast():
+            v = self.value(states).float()
+        return expectile_loss(target_q - v, self.tau), v.detach()
+
+    def _q_loss(
+        self,
+        states: th.Tensor,
+        actions: th.Tensor,
+        rewards: th.Tensor,
+        next_states: th.Tensor,
+        terminals: th.Tensor,
+        bf16: bool,
+    ) -> th.Tensor:
+        """The sum over the two Q heads of their mean squared TD errors towards ``r + gamma (1 - done) V(s')``."""
+        autocast = functools.partial(bf16_autocast, states.device, bf16)
+        with th.no_grad(), autocast():
+            next_v = self.value(next_states).float()
+        target = rewards + self.gamma * (1.0 - terminals) * next_v
+        with autocast():
+            q = self.q_nets(th.cat([states, actions], dim=-1)).squeeze(-1).float()
+        return (q - target).pow(2).mean(-1).sum()
+
     def train_step(self, batch: TransitionBatch, bf16: bool = False) -> dict[str, th.Tensor]:
         """
         One gradient step of V then Q, then the target update; returns the losses (0-dim tensors).
@@ -240,25 +285,16 @@ class IQLCritic(nn.Module):
         :param bf16: run the forward passes under bfloat16 autocast. The weights, the optimizer states, the output
             layers (:func:`fp32_output`), the TD targets and the losses stay fp32.
         """
-        autocast = functools.partial(bf16_autocast, batch.states.device, bf16)
-        with th.no_grad(), autocast():
-            target_q = self.q_value(batch.states, batch.actions).float()
-        with autocast():
-            v = self.value(batch.states).float()
-        v_loss = expectile_loss(target_q - v, self.tau)
+        losses = self._compiled or {"_v_loss": self._v_loss, "_q_loss": self._q_loss}
+        v_loss, v = losses["_v_loss"](batch.states, batch.actions, bf16)
         self.v_optimizer.zero_grad(set_to_none=True)
         v_loss.backward()
         self.v_optimizer.step()
 
-        with th.no_grad(), autocast():
-            next_v = self.value(batch.next_states).float()
-        target = batch.rewards + self.gamma * (1.0 - batch.terminals) * next_v
-        with autocast():
-            q = self.q_nets(th.cat([batch.states, batch.actions], dim=-1)).squeeze(-1).float()
-        # The sum over the two heads of their mean squared errors.
-        q_loss = (q - target).pow(2).mean(-1).sum()
+        # Q's target takes V after its step, as in IQL.
+        q_loss = losses["_q_loss"](batch.states, batch.actions, batch.rewards, batch.next_states, batch.terminals, bf16)
         self.q_optimizer.zero_grad(set_to_none=True)
         q_loss.backward()
         self.q_optimizer.step()
         soft_update(self.q_nets, self.q_targets, self.polyak)
-        return {"v_loss": v_loss.detach(), "q_loss": q_loss.detach() / 2, "v_mean": v.detach().mean()}
+        return {"v_loss": v_loss.detach(), "q_loss": q_loss.detach() / 2, "v_mean": v.mean()}

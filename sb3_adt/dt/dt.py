@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import warnings
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import minari
 import numpy as np
@@ -51,7 +51,26 @@ class DT(OfflineAlgorithm):
     :param target_return: desired episode return at prediction, in reward units; None: the best return in the
         dataset
     :param return_scale: the prompt is ``return_to_go * return_scale`` (0.001 for MuJoCo, as DT and CORL)
-    :param kwargs: see :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm` (``critic_steps`` is ignored)
+    :param learning_rate: transformer learning rate (AdamW)
+    :param batch_size: transformer minibatch size (segments)
+    :param context_len: K, timesteps per segment
+    :param warmup_steps: linear learning-rate warm-up of the transformer, capped at a tenth of each ``learn``'s run
+    :param max_grad_norm: gradient clipping of the transformer
+    :param bf16: bfloat16 autocast of the training forward passes: ``True``, ``False`` or ``"auto"``
+    :param compile: ``torch.compile`` the training steps' forward passes and losses: ``True``, ``False`` or ``"auto"``
+        (see :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`)
+    :param segment_anchor: ``"start"`` or ``"end"``: whether the step drawn uniformly starts or ends a segment
+    :param download: download a dataset id that is not present locally
+    :param tensorboard_log: the log location for tensorboard (if None, no logging)
+    :param policy_kwargs: additional arguments for the policy on creation
+    :param verbose: 0 no output, 1 info, 2 debug
+    :param seed: seed for the pseudo random generators
+    :param device: device (cpu, cuda, ...)
+    :param _init_setup_model: whether or not to build the network at the creation of the instance
+
+    DT has no critic: the critic arguments of the other algorithms (``critic_steps``, ``reward_scale``, ...) are
+    refused with the reason. The shared arguments are described at length in
+    :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`.
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -59,6 +78,10 @@ class DT(OfflineAlgorithm):
         "MultiInputPolicy": DTPolicy,
     }
     policy: DTPolicy
+    _refused_arguments: ClassVar[dict[str, str]] = {
+        name: "DT has no critic to pretrain (its prompt is the return-to-go). Use VADT for a critic's value prompt."
+        for name in ("critic_steps", "critic_batch_size", "reward_scale", "reward_shift")
+    }
 
     def __init__(
         self,
@@ -70,20 +93,33 @@ class DT(OfflineAlgorithm):
         context_len: int = 20,
         target_return: float | None = None,
         return_scale: float = 1.0,
+        warmup_steps: int = 10_000,
+        max_grad_norm: float = 0.25,
+        bf16: bool | Literal["auto"] = False,
+        compile: bool | Literal["auto"] = False,
+        segment_anchor: Literal["start", "end"] = "start",
+        download: bool = False,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
         _init_setup_model: bool = True,
-        **kwargs: Any,
     ) -> None:
         if target_return is not None:
             check_finite("target_return", target_return)
         check_positive("return_scale", return_scale)
-        kwargs["critic_steps"] = 0
         self.target_return = target_return
         self.return_scale = return_scale
         self._returns_to_go: np.ndarray | None = None
         self._warned_no_rewards = False
         super().__init__(
-            policy, dataset, env, learning_rate, batch_size, context_len, _init_setup_model=False, **kwargs
-        )
+            policy, dataset, env, learning_rate, batch_size, context_len, warmup_steps=warmup_steps,
+            max_grad_norm=max_grad_norm, bf16=bf16, compile=compile,
+            critic_steps=0, segment_anchor=segment_anchor, download=download,
+            tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs, verbose=verbose, seed=seed, device=device,
+            _init_setup_model=False,
+        )  # fmt: skip
         if self.target_return is None and self.data is not None:
             self.target_return = float(self.data.episode_returns().max())
         if _init_setup_model:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import minari
 import numpy as np
@@ -60,7 +60,7 @@ class GADT(OfflineAlgorithm):
     :param learning_rate: transformer learning rate
     :param batch_size: transformer minibatch size (segments)
     :param context_len: K, timesteps per segment (paper: 10 for G-ADT). Measured at a CPU budget on the PointMaze
-        recipes (critic 6k steps, transformer 2k, 3 seeds; ``benchmarks/gadt_context.py``), 1 reached HIQL's
+        recipes (critic 6k steps, transformer 2k, 3 seeds; ``studies/gadt_context.py``), 1 reached HIQL's
         success rate and 10 stayed below it, most of the gap from the past action tokens (on the large maze
         ``policy_kwargs=dict(context_actions=False)`` recovered it): at small budgets prefer ``context_len=1``
     :param way_steps: k, the steps between a state and its subgoal (paper: 30, 20 for kitchen partial / mixed)
@@ -91,8 +91,26 @@ class GADT(OfflineAlgorithm):
     :param critic_net_arch: hidden layers of each value head (HIQL: 3 x 512)
     :param high_level_net_arch: hidden layers of the high-level policy (default: ``critic_net_arch``)
     :param high_level_beta: inverse temperature of the high-level AWR (HIQL: 1.0)
-    :param kwargs: see :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`; ``critic_batch_size``
-        defaults to HIQL's 1024 here
+    :param warmup_steps: linear learning-rate warm-up of the transformer, capped at a tenth of each ``learn``'s run
+    :param max_grad_norm: gradient clipping of the transformer
+    :param bf16: bfloat16 autocast of the training forward passes: ``True``, ``False`` or ``"auto"``
+    :param compile: ``torch.compile`` the training steps' forward passes and losses: ``True``, ``False`` or ``"auto"``
+        (see :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`)
+    :param critic_steps: gradient steps of the critic pretraining (``learn`` warns when they dwarf its
+        ``total_timesteps``)
+    :param critic_batch_size: critic minibatch size (HIQL's 1024)
+    :param reward_scale: not used (the value's reward comes from reaching the relabeled goal)
+    :param reward_shift: not used (see ``reward_scale``)
+    :param segment_anchor: ``"start"`` or ``"end"``: whether the step drawn uniformly starts or ends a segment
+    :param download: download a dataset id that is not present locally
+    :param tensorboard_log: the log location for tensorboard (if None, no logging)
+    :param policy_kwargs: additional arguments for the policy on creation
+    :param verbose: 0 no output, 1 info, 2 debug
+    :param seed: seed for the pseudo random generators
+    :param device: device (cpu, cuda, ...)
+    :param _init_setup_model: whether or not to build the network at the creation of the instance
+
+    The shared arguments are described at length in :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`.
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -129,15 +147,27 @@ class GADT(OfflineAlgorithm):
         critic_net_arch: list[int] | None = None,
         high_level_net_arch: list[int] | None = None,
         high_level_beta: float = 1.0,
+        warmup_steps: int = 10_000,
+        max_grad_norm: float = 0.25,
+        bf16: bool | Literal["auto"] = False,
+        compile: bool | Literal["auto"] = False,
+        critic_steps: int = 1_000_000,
+        critic_batch_size: int = 1024,
+        reward_scale: float = 1.0,
+        reward_shift: float = 0.0,
+        segment_anchor: Literal["start", "end"] = "start",
+        download: bool = False,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
         _init_setup_model: bool = True,
-        **kwargs: Any,
     ) -> None:
         check_choice("low_level_loss", low_level_loss, ("awr", "regression"))
         check_choice("prompt_space", prompt_space, ("observation", "goal"))
         check_choice("high_level_goals", high_level_goals, ("hiql", "value"))
         check_choice("train_prompt", train_prompt, ("hindsight", "policy"))
-        # HIQL's critic batch (the paper's too) unless one is given.
-        kwargs.setdefault("critic_batch_size", 1024)
         # Checked here too so that bad arguments fail at construction, not at the first learn().
         check_goal_sampling(way_steps, p_curr, p_traj, p_random, gamma)
         check_positive("beta", beta)
@@ -168,8 +198,13 @@ class GADT(OfflineAlgorithm):
         self.high_level_net_arch = high_level_net_arch
         self.high_level_beta = high_level_beta
         super().__init__(
-            policy, dataset, env, learning_rate, batch_size, context_len, _init_setup_model=False, **kwargs
-        )
+            policy, dataset, env, learning_rate, batch_size, context_len, warmup_steps=warmup_steps,
+            max_grad_norm=max_grad_norm, bf16=bf16, compile=compile,
+            critic_steps=critic_steps, critic_batch_size=critic_batch_size,
+            reward_scale=reward_scale, reward_shift=reward_shift, segment_anchor=segment_anchor, download=download,
+            tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs, verbose=verbose, seed=seed, device=device,
+            _init_setup_model=False,
+        )  # fmt: skip
         if self.data is not None:
             check_goal_space(self.data.observation_space, f"Dataset '{self.data.dataset_id}'")
         elif self.env is not None:

@@ -9,10 +9,10 @@ from gymnasium import spaces
 from stable_baselines3.common.type_aliases import Schedule
 
 from sb3_adt.gadt.policies import GADTPolicy
-from sb3_adt.iql.policies import MLP_ACTOR_FIXED, install_mlp_actor
+from sb3_adt.iql.policies import MLP_ACTOR_FIXED, MarkovPredict, install_mlp_actor
 
 
-class HIQLPolicy(GADTPolicy):
+class HIQLPolicy(MarkovPredict, GADTPolicy):
     """
     HIQL as a configuration of G-ADT's policy: the same goal-conditioned value and high-level policy (the subgoal
     ``pi_h(s, g)``, queried at every step as HIQL does), and a Markov MLP low-level policy ``pi_l(a | s, subgoal)``

@@ -10,7 +10,9 @@ from gymnasium import spaces
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
+from sb3_adt.common.datasets import is_goal_space
 from sb3_adt.common.optim import make_optimizer
+from sb3_adt.common.policies import HierarchicalTransformerPolicy, TransformerContext
 from sb3_adt.common.validation import check_net_arch
 from sb3_adt.critics.iql import mlp
 from sb3_adt.vadt.policies import VADTPolicy
@@ -82,7 +84,51 @@ def install_mlp_actor(
 MLP_ACTOR_FIXED = dict(context_len=1, n_layers=1, d_model=8, n_heads=1)
 
 
-class IQLPolicy(VADTPolicy):
+class MarkovPredict(HierarchicalTransformerPolicy):
+    """
+    ``predict`` of a policy with a one-step MLP actor, as SB3's MLP policies have it: the action depends on the
+    observation alone, and the state is None in and out (nothing of the past enters the actor or its prompt).
+    """
+
+    def predict(  # type: ignore[override]  # the state is None, not a TransformerContext
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+        rewards: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, None]:
+        """
+        The actions for the observations, as :meth:`HierarchicalTransformerPolicy.predict` with a context of one
+        step; non-finite observations are refused as there.
+
+        :param observation: one observation or a batch from a VecEnv (dicts for goal envs)
+        :param state: ignored (None, as SB3's MLP policies return)
+        :param episode_start: ignored (no context to clear)
+        :param deterministic: unused, the actor is deterministic
+        :param rewards: ignored (no prompt reads them)
+        :return: the actions and None
+        """
+        space = self.observation_space
+        first: Any = observation.get("observation") if isinstance(observation, dict) else observation
+        shape = (space["observation"] if is_goal_space(space) else space).shape or ()
+        # Bad shapes and keys are refused by the call below, which also counts the envs.
+        n = len(first) if isinstance(first, np.ndarray | list) and np.ndim(first) > len(shape) else 1
+        # A full one-step context takes predict's traced path; the actor reads only the step's own token.
+        actions, _ = super().predict(observation, self._full_context(n), None, deterministic)
+        return actions, None
+
+    def _full_context(self, n_envs: int) -> TransformerContext:
+        contexts = self.__dict__.setdefault("_full_contexts", {})
+        key = (n_envs, str(self.device))
+        if key not in contexts:
+            empty = self.initial_context(n_envs)
+            ones = np.ones(n_envs, dtype=np.int64)
+            contexts[key] = TransformerContext(self.context_owner, empty.window, empty.window_timesteps, ones, ones)
+        return contexts[key]
+
+
+class IQLPolicy(MarkovPredict, VADTPolicy):
     """
     IQL as a configuration of the hierarchical policy: no prompt, a context of one step, and an MLP actor as the
     low-level policy (the framework calls the low level ``transformer``; here it is :class:`MlpActor`).

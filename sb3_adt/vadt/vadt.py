@@ -58,6 +58,8 @@ class VADT(OfflineAlgorithm):
     :param warmup_steps: linear learning-rate warm-up of the transformer, capped at a tenth of each ``learn``'s run
     :param max_grad_norm: gradient clipping of the transformer
     :param bf16: bfloat16 autocast of the training forward passes: ``True``, ``False`` or ``"auto"``
+    :param compile: ``torch.compile`` the training steps' forward passes and losses: ``True``, ``False`` or ``"auto"``
+        (see :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`)
     :param critic_steps: gradient steps of the critic pretraining (the paper's 1M; ``learn`` warns when they
         dwarf its ``total_timesteps``)
     :param critic_batch_size: critic minibatch size (transitions)
@@ -105,6 +107,7 @@ class VADT(OfflineAlgorithm):
         warmup_steps: int = 10_000,
         max_grad_norm: float = 0.25,
         bf16: bool | Literal["auto"] = False,
+        compile: bool | Literal["auto"] = False,
         critic_steps: int = 1_000_000,
         critic_batch_size: int = 256,
         reward_scale: float = 1.0,
@@ -145,7 +148,8 @@ class VADT(OfflineAlgorithm):
         self.critic_net_arch = critic_net_arch
         super().__init__(
             policy, dataset, env, learning_rate, batch_size, context_len, warmup_steps=warmup_steps,
-            max_grad_norm=max_grad_norm, bf16=bf16, critic_steps=critic_steps, critic_batch_size=critic_batch_size,
+            max_grad_norm=max_grad_norm, bf16=bf16, compile=compile,
+            critic_steps=critic_steps, critic_batch_size=critic_batch_size,
             reward_scale=reward_scale, reward_shift=reward_shift, segment_anchor=segment_anchor, download=download,
             tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs, verbose=verbose, seed=seed, device=device,
             _init_setup_model=False,

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import importlib.util
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 #: The rl-zoo3 configs: the repository's ``zoo_configs`` folder, shipped in the package as ``sb3_adt/zoo/configs``.
@@ -39,18 +40,28 @@ examples:
 """
 
 
+#: What ``python -m sb3_adt.zoo`` says without rl-zoo3.
+ZOO_MISSING = "python -m sb3_adt.zoo needs rl-zoo3: pip install 'sb3_adt[zoo]'"
+
+
+def _import_rl_zoo3() -> None:
+    try:
+        import rl_zoo3  # noqa: F401
+    except ImportError as error:
+        raise ImportError(ZOO_MISSING) from error
+
+
 def register_algorithms() -> dict[str, type]:
     """
-    Add the sb3_adt algorithms to ``rl_zoo3.ALGOS`` (those whose module is present), and make rl-zoo3's
-    periodic evaluation feed rewards to ``predict`` (DT's return-to-go).
+    Add the sb3_adt algorithms to ``rl_zoo3.ALGOS`` (those whose module is present). Nothing else of rl-zoo3
+    changes: the launcher's evaluation with rewards is :func:`rewards_fed_to_evaluation`.
 
     :return: the names and classes added
     """
+    _import_rl_zoo3()
     import rl_zoo3
-    import rl_zoo3.exp_manager
 
     import sb3_adt.datasets  # noqa: F401  (registers sb3_adt/Stitch-v0 for --env)
-    from sb3_adt.common.evaluation import RewardFeedingEvalCallback
 
     added = {}
     for name, path in _ALGORITHMS.items():
@@ -62,17 +73,36 @@ def register_algorithms() -> dict[str, type]:
         except (ImportError, AttributeError):
             continue
     rl_zoo3.ALGOS.update(added)
-    # ExperimentManager builds its EvalCallback by this module-level name; the replacement takes the same
-    # arguments and evaluates through sb3_adt.common.evaluation.evaluate_policy (same results for every algorithm
-    # except DT, which also gets the rewards).
-    # A monkeypatch of the class that rl_zoo3 imported, which mypy refuses as an assignment to a type.
-    rl_zoo3.exp_manager.EvalCallback = RewardFeedingEvalCallback  # type: ignore[misc]
     if importlib.util.find_spec("gymnasium_robotics") is not None:
         import gymnasium as gym
         import gymnasium_robotics
 
         gym.register_envs(gymnasium_robotics)
     return added
+
+
+@contextlib.contextmanager
+def rewards_fed_to_evaluation() -> Iterator[None]:
+    """
+    While inside, rl-zoo3's periodic evaluation is
+    :class:`~sb3_adt.common.evaluation.RewardFeedingEvalCallback` (DT's return-to-go counts down; the same
+    results and printed lines as SB3's ``EvalCallback`` for the other algorithms); rl-zoo3 is restored after.
+    """
+    import rl_zoo3.exp_manager
+
+    from sb3_adt.common.evaluation import RewardFeedingEvalCallback
+
+    # rl-zoo3 (2.x) has no hook for its evaluation callback: ExperimentManager.create_callbacks builds
+    # ``EvalCallback`` by its module-level name, and the ``callback`` hyperparameter can only add callbacks, not
+    # replace that one or reach the eval env it makes. So the name is swapped, but only around the launcher's own
+    # train / enjoy call, and put back after, so that importing sb3_adt.zoo or registering the algorithms never
+    # changes rl-zoo3 for the rest of a process. mypy refuses an assignment to a class, hence the ignore.
+    original = rl_zoo3.exp_manager.EvalCallback
+    rl_zoo3.exp_manager.EvalCallback = RewardFeedingEvalCallback  # type: ignore[misc]
+    try:
+        yield
+    finally:
+        rl_zoo3.exp_manager.EvalCallback = original  # type: ignore[misc]
 
 
 def default_config(algo: str) -> Path | None:
@@ -132,25 +162,66 @@ def zoo_arguments(command: str, rest: list[str]) -> list[str]:
     return rest
 
 
+def check_no_normalize(rest: list[str]) -> None:
+    """
+    Refuse rl-zoo3's ``normalize`` (in the config of ``--env`` or in ``-params``): rl-zoo3 would wrap the env in
+    ``VecNormalize``, and the model, which normalizes observations with its dataset's statistics, would see them
+    normalized twice. The model's constructor refuses such an env too; this says it before rl-zoo3 starts, and
+    names the setting.
+
+    :param rest: rl-zoo3's arguments (after :func:`zoo_arguments`)
+    """
+    import yaml
+
+    config, env = _option(rest, "-conf", "--conf-file"), _option(rest, "--env")
+    found = None
+    hyperparams = (yaml.safe_load(Path(config).read_text()) or {}) if config and Path(config).is_file() else {}
+    if env is not None and (hyperparams.get(env) or {}).get("normalize"):
+        found = f"`normalize` in {config} [{env}]"
+    start = next((i for i, arg in enumerate(rest) if arg in ("-params", "--hyperparams")), len(rest))
+    for arg in rest[start + 1 :]:
+        if arg.startswith("-"):
+            break
+        if arg.startswith("normalize:") and arg.split(":", 1)[1].strip() not in ("False", "false", "0", "None"):
+            found = f"`-params {arg}`"
+    if found is not None:
+        raise ValueError(
+            f"{found} asks rl-zoo3 to wrap the env in VecNormalize, but sb3_adt models normalize observations "
+            "themselves with their dataset's statistics: the observations would be normalized twice. Remove it "
+            "(the model's normalization is saved with it, and enjoy needs none)."
+        )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in ("train", "enjoy"):
         print(USAGE)
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     command, rest = argv[0], argv[1:]
+    try:
+        _import_rl_zoo3()
+    except ImportError:
+        print(ZOO_MISSING, file=sys.stderr)
+        return 1
     register_algorithms()
     rest = zoo_arguments(command, rest)
+    try:
+        check_no_normalize(rest)
+    except ValueError as error:
+        print(error, file=sys.stderr)
+        return 2
     old_argv = sys.argv
     sys.argv = [f"rl_zoo3.{command}", *rest]
     try:
-        if command == "train":
-            from rl_zoo3.train import train
+        with rewards_fed_to_evaluation():
+            if command == "train":
+                from rl_zoo3.train import train
 
-            train()
-        else:
-            from rl_zoo3.enjoy import enjoy
+                train()
+            else:
+                from rl_zoo3.enjoy import enjoy
 
-            enjoy()
+                enjoy()
     finally:
         sys.argv = old_argv
     return 0

@@ -379,9 +379,9 @@ def _read_episodes(ds: minari.MinariDataset, obs_keys: tuple[str, ...]) -> Itera
     The selected episodes of ``ds`` as dicts of arrays in Minari's layout (``id``, ``observations``, ``actions``,
     ``rewards``, ``terminations``, ``truncations``), without their infos.
 
-    Minari's hdf5 storage spends about 0.7 ms per episode in h5py's high-level API and in decoding infos; the
-    same datasets read with h5py's low-level calls take about 0.2 ms. Anything else (arrow storage, JPEG-encoded
-    images) goes through the storage's own ``get_episodes``.
+    Minari's hdf5 storage spends most of its time per episode in h5py's high-level API and in decoding infos, which
+    h5py's low-level calls skip (``speed/bench_flatten.py``; the figures are in BENCHMARKS.md). Anything else
+    (arrow storage, JPEG-encoded images) goes through the storage's own ``get_episodes``.
 
     :param ds: the Minari dataset (its ``episode_indices`` select the episodes)
     :param obs_keys: for dict observations, the keys to read

@@ -16,7 +16,7 @@ def make_optimizer(
     ``optimizer_class(params, **kwargs)``, with torch's multi-tensor implementation chosen where it has one.
 
     Adam and AdamW get ``fused=True`` (one kernel over all parameters, on CPU as on CUDA; the default on CPU is a
-    Python loop over the parameters, 3x slower at the critics' sizes and 8x at the transformer's), other torch
+    Python loop over the parameters, several times slower at the critics' and the transformer's sizes), other torch
     optimizers that take ``foreach`` get ``foreach=True``. The math is the same; ``kwargs`` that set either win.
 
     :param optimizer_class: the optimizer class

@@ -4,11 +4,10 @@ Where bfloat16 and ``torch.compile`` pay: ``bf16="auto"`` and ``compile="auto"``
 With ``bf16`` on, the forward passes of every training step run under bfloat16 autocast, those of the critic
 pretraining (``_critic_update``) and of the transformer (or MLP actor). The weights, the optimizers, the output
 layers of the critics and MLP actors, the targets and every loss stay fp32; relabeling the dataset (prompts,
-advantages, weights) runs in fp32 (even inside a caller's autocast region) and ``predict`` ignores ``bf16``. On a
-CPU with AMX the transformer step is about 1.6x faster, the HIQL critic step 1.6x, the IQL critic step 1.1-1.25x;
-an AMD EPYC with AVX-512 BF16 (Zen 4) gains too (BENCHMARKS.md); on CPUs without native bf16 (Zen 3, AVX2 only)
-all are slower. ``tests/test_speed.py`` checks that V-ADT learns as well
-with it as without. The figures are in BENCHMARKS.md.
+advantages, weights) runs in fp32 (even inside a caller's autocast region) and ``predict`` ignores ``bf16``. It
+pays on CPUs with native bf16 units (AMX on Sapphire Rapids, AVX-512 BF16 on Zen 4) and costs on those without
+(Zen 3, AVX2 only), which is what ``"auto"`` checks; ``tests/test_speed.py`` checks that V-ADT learns as well
+with it as without. The figures, per kind of CPU, are in BENCHMARKS.md.
 
 With ``compile`` on, the forward pass and loss of each training step (the transformer's, and the critics' losses)
 run as graphs compiled by ``torch.compile`` (inductor); backward, clipping and the optimizers stay as they are.

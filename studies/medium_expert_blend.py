@@ -47,7 +47,7 @@ def on_line(action: np.ndarray, medium: np.ndarray, expert: np.ndarray) -> float
 
 def episode(model: Any, env: gym.Env, seed: int, clock: int = 0) -> tuple[float, int, np.ndarray]:
     """One deterministic episode from the reset of ``seed``: its return, its length and the first action."""
-    from sb3_adt.common.policies import TransformerContext
+    from sb3_adt.common.context import TransformerContext
 
     policy = model.policy
     obs, _ = env.reset(seed=seed)

@@ -11,9 +11,9 @@ import torch as th
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
+from sb3_adt.common.context import TransformerContext
 from sb3_adt.common.datasets import OfflineData
 from sb3_adt.common.offline_algorithm import OfflineAlgorithm
-from sb3_adt.common.policies import TransformerContext
 from sb3_adt.common.validation import check_finite, check_positive
 from sb3_adt.dt.policies import DTPolicy
 

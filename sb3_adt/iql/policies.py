@@ -10,9 +10,10 @@ from gymnasium import spaces
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
+from sb3_adt.common.context import TransformerContext
 from sb3_adt.common.datasets import is_goal_space
 from sb3_adt.common.optim import make_optimizer
-from sb3_adt.common.policies import HierarchicalTransformerPolicy, TransformerContext
+from sb3_adt.common.policies import HierarchicalTransformerPolicy
 from sb3_adt.common.validation import check_net_arch
 from sb3_adt.critics.iql import mlp
 from sb3_adt.vadt.policies import VADTPolicy

@@ -60,11 +60,6 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     "vadt-qprompt": AlgorithmSpec(
         "sb3_adt.vadt:VADT", kwargs={"train_prompt": "q"}, description="probe: trained on the prompt Q(s, a)"
     ),
-    "vadt-start": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs={"segment_anchor": "start"},
-        description="V-ADT as before 0.3: segment starts drawn uniformly (the original DT's and the authors' sampling)",
-    ),
     "vadt-ends": AlgorithmSpec(
         "sb3_adt.vadt:VADT", kwargs={"segment_anchor": "end"}, description="probe: segment ends drawn uniformly"
     ),

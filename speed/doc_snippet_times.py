@@ -6,8 +6,14 @@ Each page runs in a fresh process with one torch thread, in a temporary folder a
 runs it but unshortened. The figure is the process's CPU time (user + system), which on one thread is close to the
 wall time of an otherwise idle core and, unlike wall time, does not grow when other work shares the machine.
 
-    python speed/doc_snippet_times.py                      # every page
-    python speed/doc_snippet_times.py guide/quickstart.rst # some pages
+With ``--fractions a b`` each page runs twice, with its gradient-step budgets (``critic_steps``, ``learn(n)``,
+``total_timesteps``, ``steps = n``) cut to the fractions ``a`` and ``b`` and everything else (datasets,
+evaluations) as written, and the full budget's time is extrapolated on the line through the two: the steps' cost is
+linear in their number, the rest is the same in both runs. It takes ``a + b`` of the full run's time.
+
+    python speed/doc_snippet_times.py                                  # every page, full budgets
+    python speed/doc_snippet_times.py --fractions 0.05 0.1             # every page, extrapolated
+    python speed/doc_snippet_times.py guide/quickstart.rst             # some pages
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import argparse
 import os
 import pathlib
 import platform
+import re
 import resource
 import subprocess
 import sys
@@ -28,6 +35,16 @@ sys.path.insert(0, str(ROOT / "tests"))
 from test_docs import DOCS, SETUP, code_blocks, python_pages  # noqa: E402
 
 PRELUDE = "import torch; torch.set_num_threads(1)\n"
+#: The gradient-step budgets of the pages' examples, as ``--fractions`` scales them.
+BUDGETS = [r"(critic_steps=)([\d_]+)", r"(total_timesteps=)([\d_]+)", r"(\.learn\()([\d_]+)(?=[,)])",
+           r"(?m)(^\s*steps = )([\d_]+)$"]  # fmt: skip
+
+
+def scale_budgets(code: str, fraction: float) -> str:
+    """``code`` with every gradient-step budget multiplied by ``fraction`` (at least 2 steps)."""
+    for pattern in BUDGETS:
+        code = re.sub(pattern, lambda m: f"{m.group(1)}{max(2, round(int(m.group(2)) * fraction))}", code)
+    return code
 
 
 def cpu_model() -> str:
@@ -40,10 +57,12 @@ def cpu_model() -> str:
     return f"{model} (family {fields.get('CPU family', '?').strip()} model {fields.get('Model', '?').strip()})"
 
 
-def time_page(page: pathlib.Path) -> tuple[float, float, int]:
+def time_page(page: pathlib.Path, fraction: float = 1.0) -> tuple[float, float, int]:
     """(CPU seconds, wall seconds, return code) of one page's examples, run in order in a fresh process."""
     name = page.relative_to(DOCS).as_posix()
     code = "\n".join(body for language, body in code_blocks(page.read_text()) if language == "python")
+    if fraction != 1.0:
+        code = scale_budgets(code, fraction)
     with tempfile.TemporaryDirectory() as tmp:
         cwd = pathlib.Path(tmp) / "cwd"
         cwd.mkdir()
@@ -66,14 +85,32 @@ def time_page(page: pathlib.Path) -> tuple[float, float, int]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("pages", nargs="*", help="pages relative to docs/ (default: every page with Python examples)")
+    parser.add_argument(
+        "--fractions",
+        nargs=2,
+        type=float,
+        metavar=("A", "B"),
+        help="run each page at these fractions of its step budgets and extrapolate to the full one",
+    )
     args = parser.parse_args()
     pages = [DOCS / p for p in args.pages] if args.pages else python_pages()
     print(f"CPU: {cpu_model()}, 1 torch thread")
-    print("| page | CPU time | wall time |\n|---|---|---|")
+    if args.fractions is None:
+        print("| page | CPU time | wall time |\n|---|---|---|")
+    else:
+        a, b = args.fractions
+        print(f"| page | CPU time at {a:g} / {b:g} of the budget | full budget, extrapolated |\n|---|---|---|")
     for page in pages:
-        cpu, wall, rc = time_page(page)
-        status = "" if rc == 0 else f" (failed, rc {rc})"
-        print(f"| {page.relative_to(DOCS).as_posix()} | {cpu / 60:.1f} min | {wall / 60:.1f} min{status} |", flush=True)
+        name = page.relative_to(DOCS).as_posix()
+        if args.fractions is None:
+            cpu, wall, rc = time_page(page)
+            status = "" if rc == 0 else f" (failed, rc {rc})"
+            print(f"| {name} | {cpu / 60:.1f} min | {wall / 60:.1f} min{status} |", flush=True)
+            continue
+        (cpu_a, _, rc_a), (cpu_b, _, rc_b) = time_page(page, a), time_page(page, b)
+        full = cpu_a + (cpu_b - cpu_a) / (b - a) * (1.0 - a)
+        status = "" if rc_a == rc_b == 0 else " (failed)"
+        print(f"| {name} | {cpu_a:.0f} s / {cpu_b:.0f} s | {full / 60:.1f} min{status} |", flush=True)
 
 
 if __name__ == "__main__":

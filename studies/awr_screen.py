@@ -64,7 +64,7 @@ def main() -> None:
         print(f"\n### {dataset}\n")
         print("| algorithm | seed | final | over the evaluations (1k / 2k / 3k) | ESS | clipped |")
         print("|---|---|---|---|---|---|")
-        for line in rows(pathlib.Path(args.cpu), dataset, ["vadt", "dt", "iql"], "cpu: "):
+        for line in rows(pathlib.Path(args.cpu), dataset, ["vadt-start", "vadt", "dt", "iql"], "cpu: "):
             print(line)
         for line in rows(awr, dataset, None, ""):
             print(line)

@@ -263,8 +263,12 @@ def test_the_probes_suite_is_the_cpu_budget_with_a_longer_critic_and_its_probes_
     dataset = probes.datasets["hopper-medium-replay"]
     assert dataset == cpu.datasets["hopper-medium-replay"]
     base = build_kwargs(probes, "vadt", dataset, 0)
-    for algorithm, changed in [("vadt-context1", {"context_len": 1}), ("vadt-qprompt", {"train_prompt": "q"})]:
-        assert build_kwargs(probes, algorithm, dataset, 0) == {**base, **changed}
+    assert build_kwargs(probes, "vadt-context1", dataset, 0) == {**base, "context_len": 1}
+    # The AWR screen's probes change one setting of V-ADT's defaults of when it began: segment starts drawn.
+    start = build_kwargs(probes, "vadt-start", dataset, 0)
+    assert start == {**base, "segment_anchor": "start"}
+    assert build_kwargs(probes, "vadt-ends", dataset, 0) == {**start, "segment_anchor": "end"}
+    assert build_kwargs(probes, "vadt-qprompt", dataset, 0) == {**start, "train_prompt": "q"}
     notime = build_kwargs(probes, "vadt-notime", dataset, 0)
-    assert notime == {**base, "policy_kwargs": {**base["policy_kwargs"], "timestep_embedding": False}}
+    assert notime == {**start, "policy_kwargs": {**base["policy_kwargs"], "timestep_embedding": False}}
     assert build_kwargs(cpu, "dt-ends", dataset, 0) == {**build_kwargs(cpu, "dt", dataset, 0), "segment_anchor": "end"}

@@ -371,3 +371,24 @@ def test_zips_of_0_1_0_load_with_their_layout_and_act_exactly_as_before(algorith
             action, state = loaded.predict({key: value[t] for key, value in obs.items()}, state, episode_start=starts)
             actions.append(action)
         np.testing.assert_allclose(np.array(actions), np.array(record[algorithm.__name__]), rtol=0, atol=1e-6)
+
+
+def test_a_zip_saved_before_a_default_changed_trains_on_as_it_was_trained(pendulum_dataset, tmp_path):
+    # V-ADT's segment_anchor became "end"; a zip written before the argument existed was trained on drawn starts.
+    path = tmp_path / "new.zip"
+    VADT("TransformerPolicy", DATASET, **SMALL).learn(2).save(path)
+    old = tmp_path / "before.zip"
+    with zipfile.ZipFile(path) as source, zipfile.ZipFile(old, "w") as target:
+        for item in source.infolist():
+            payload = source.read(item)
+            if item.filename == "data":
+                data = json.loads(payload)
+                del data["segment_anchor"]
+                payload = json.dumps(data).encode()
+            target.writestr(item, payload)
+    assert VADT.load(path, dataset=DATASET).segment_anchor == "end"
+    loaded = VADT.load(old, dataset=DATASET)
+    assert loaded.segment_anchor == "start"
+    loaded.learn(1, reset_num_timesteps=False)
+    assert loaded._segment_sampler.anchor == "start"
+    assert VADT.load(old, segment_anchor="end").segment_anchor == "end"  # a keyword of load still wins

@@ -239,3 +239,11 @@ def test_degenerate_awr_weights_are_logged_and_warned(pendulum_dataset, tmp_path
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
         calm.learn(1, log_interval=None)
+
+
+def test_segment_ends_are_the_default_and_starts_stay_reachable(pendulum_dataset):
+    # Drawn segment ends became V-ADT's default (measured in RESULTS.md); starts, the authors' sampling, remain.
+    model = VADT("TransformerPolicy", "test/pendulum-mixed-v0", **SMALL).learn(1)
+    assert model.segment_anchor == "end" and model._segment_sampler.anchor == "end"
+    starts = VADT("TransformerPolicy", "test/pendulum-mixed-v0", segment_anchor="start", **SMALL).learn(1)
+    assert starts._segment_sampler.anchor == "start"

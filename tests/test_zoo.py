@@ -52,6 +52,8 @@ def test_paper_values_in_configs():
     assert vadt["AntMaze_UMaze-v5"]["beta"] == 1.0 and vadt["AntMaze_Large_Diverse_GR-v5"]["beta"] == 6.0
     alt = yaml.safe_load((ZOO_CONFIGS / "vadt_antmaze_alt.yml").read_text())
     assert [alt[k]["beta"] for k in alt] == [3.0, 6.0, 15.0]
+    # The paper draws segment starts; V-ADT's default draws ends (see its docs page).
+    assert {vadt[k]["segment_anchor"] for k in vadt} == {alt[k]["segment_anchor"] for k in alt} == {"start"}
     gadt = yaml.safe_load((ZOO_CONFIGS / "gadt.yml").read_text())
     assert gadt["AntMaze_UMaze-v5"]["context_len"] == 10 and gadt["AntMaze_UMaze-v5"]["way_steps"] == 30
     assert gadt["FrankaKitchen-v1"]["way_steps"] == 20 and gadt["AntMaze_UMaze-v5"]["n_timesteps"] == 100_000

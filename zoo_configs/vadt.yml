@@ -24,6 +24,7 @@ Hopper-v5: &mujoco
   critic_learning_rate: 0.0003
   critic_batch_size: 256
   reward_scale: 1.0
+  segment_anchor: start        # the paper's segment sampling (sb3_adt's default: end)
   policy_kwargs: &transformer
     d_model: 128
     n_layers: 3

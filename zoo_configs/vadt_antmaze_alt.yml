@@ -19,6 +19,7 @@ AntMaze_UMaze-v5: &antmaze
   critic_learning_rate: 0.0003
   critic_batch_size: 256
   reward_shift: -1.0
+  segment_anchor: start        # the paper's segment sampling (sb3_adt's default: end)
   policy_kwargs:
     d_model: 128
     n_layers: 3

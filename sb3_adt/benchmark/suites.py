@@ -39,6 +39,10 @@ class AlgorithmSpec:
     peer: bool = False
 
 
+#: The AWR screen's probes are one change each from V-ADT's defaults of when the screen began, segment starts drawn
+#: (``vadt-start``), so that their kept runs keep their meaning.
+_FROM_STARTS: dict[str, Any] = {"segment_anchor": "start"}
+
 #: The algorithms by name: V-ADT, its three ablations of section 5.2, the baselines, then G-ADT and HIQL.
 ALGORITHMS: dict[str, AlgorithmSpec] = {
     "vadt": AlgorithmSpec("sb3_adt.vadt:VADT", description="V-ADT: value prompt, AWR loss, [prompt ; state] tokens"),
@@ -55,13 +59,24 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         "sb3_adt.vadt:VADT", kwargs={"context_len": 1}, description="probe: no history (context 1)"
     ),
     "vadt-notime": AlgorithmSpec(
-        "sb3_adt.vadt:VADT", policy_kwargs={"timestep_embedding": False}, description="probe: no timestep embedding"
+        "sb3_adt.vadt:VADT",
+        kwargs=_FROM_STARTS,
+        policy_kwargs={"timestep_embedding": False},
+        description="probe: no timestep embedding",
     ),
     "vadt-qprompt": AlgorithmSpec(
-        "sb3_adt.vadt:VADT", kwargs={"train_prompt": "q"}, description="probe: trained on the prompt Q(s, a)"
+        "sb3_adt.vadt:VADT",
+        kwargs={**_FROM_STARTS, "train_prompt": "q"},
+        description="probe: trained on the prompt Q(s, a)",
     ),
     "vadt-ends": AlgorithmSpec(
         "sb3_adt.vadt:VADT", kwargs={"segment_anchor": "end"}, description="probe: segment ends drawn uniformly"
+    ),
+    # V-ADT's default before segment ends were: the runs made with it keep their name beside the new default's.
+    "vadt-start": AlgorithmSpec(
+        "sb3_adt.vadt:VADT",
+        kwargs={"segment_anchor": "start"},
+        description="V-ADT with segment starts drawn uniformly (its default in sb3_adt 0.2.0)",
     ),
     "vadt-notime-ends": AlgorithmSpec(
         "sb3_adt.vadt:VADT",
@@ -71,12 +86,12 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     ),
     "vadt-selfnorm": AlgorithmSpec(
         "sb3_adt.vadt:VADT",
-        kwargs={"self_normalize_weights": True},
+        kwargs={**_FROM_STARTS, "self_normalize_weights": True},
         description="probe: AWR weights divided by their batch sum (self-normalized)",
     ),
     "vadt-b256": AlgorithmSpec(
         "sb3_adt.vadt:VADT",
-        kwargs={"batch_size": 256, "learning_rate": 4e-4},
+        kwargs={**_FROM_STARTS, "batch_size": 256, "learning_rate": 4e-4},
         description="probe: batch 256 with the learning rate scaled with it (4e-4)",
     ),
     "vadt-markov": AlgorithmSpec(
@@ -294,7 +309,8 @@ _CPU = Suite(
         "pointmaze-large": _cpu_pointmaze("large", 800),
         "stitch": _stitch("bench/stitch-v0", 200),
     },
-    algorithms=_CORE + GOAL_ALGORITHMS + PEER_ALGORITHMS,
+    # vadt-start: the V-ADT rows of before segment ends became the default, kept beside the new ones.
+    algorithms=_CORE + ("vadt-start",) + GOAL_ALGORITHMS + PEER_ALGORITHMS,
     steps=3000,
     critic_steps=20_000,
     eval_freq=1000,
@@ -359,7 +375,7 @@ SUITES: dict[str, Suite] = {
             }.items()
         },
         algorithms=(
-            "vadt",
+            "vadt-start",
             "vadt-notime",
             "vadt-ends",
             "vadt-notime-ends",
@@ -368,8 +384,9 @@ SUITES: dict[str, Suite] = {
             "vadt-b256",
         ),
         seeds=1,
-        description="the cpu suite's budget and critics, one change at a time from V-ADT's defaults (screened on "
-        "seed 0; the baseline is the cpu suite's own V-ADT): what makes the AWR transformer slow at a small budget",
+        description="the cpu suite's budget and critics, one change at a time from V-ADT's defaults of when the "
+        "screen began (segment starts drawn, vadt-start; screened on seed 0, the baseline is the cpu suite's own "
+        "vadt-start runs): what makes the AWR transformer slow at a small budget",
     ),
     "awr-markov": replace(
         _CPU,

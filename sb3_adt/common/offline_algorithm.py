@@ -353,6 +353,7 @@ class OfflineAlgorithm(OfflineTrainingLoop):
         path, metadata = save_util.prepare_load(path, cls)
         if save_util.saved_version(metadata) < (0, 2, 0):
             kwargs.update(cls._legacy_attributes())
+        saved = save_util.saved_attribute_names(path)
         try:
             model = super().load(path, env=env, device=device, **kwargs)
         except ValueError as error:
@@ -361,9 +362,18 @@ class OfflineAlgorithm(OfflineTrainingLoop):
                 raise
             raise explained from None
         model._pending_rng_state = model.__dict__.pop("_rng_state", None)
+        # A zip saved before an argument's default changed trains on as it was trained (a zip written before the
+        # argument existed was trained with its former default).
+        for name, former in cls._former_defaults.items():
+            if saved is not None and name not in saved and name not in kwargs:
+                setattr(model, name, former)
         if dataset is not None:
             model.set_dataset(dataset)
         return model
+
+    #: Arguments whose default changed after zips were saved without them, and the value those zips were trained
+    #: with (see ``load``).
+    _former_defaults: ClassVar[dict[str, Any]] = {}
 
     @classmethod
     def _legacy_attributes(cls) -> dict[str, Any]:

@@ -265,6 +265,26 @@ def check_model_file(path: str | pathlib.Path | io.BufferedIOBase, algorithm: ty
             ) from None
 
 
+def saved_attribute_names(path: pathlib.Path | io.BufferedIOBase) -> set[str] | None:
+    """
+    The names of the attributes a model zip saved (the keys of its ``data``), read without building anything;
+    None for a stream that cannot seek (read once by SB3).
+
+    :param path: a checked model zip (:func:`prepare_load`'s path) or a seekable binary stream
+    """
+    if not isinstance(path, (str, pathlib.Path)):
+        if not (hasattr(path, "seekable") and path.seekable()):
+            return None
+        start = path.tell()
+        try:
+            with zipfile.ZipFile(path) as archive:
+                return set(_read_json(archive, "data", repr(path)))
+        finally:
+            path.seek(start)
+    with zipfile.ZipFile(path) as archive:
+        return set(_read_json(archive, "data", str(path)))
+
+
 def prepare_load(
     path: str | pathlib.Path | io.BufferedIOBase, algorithm: type
 ) -> tuple[pathlib.Path | io.BufferedIOBase, dict | None]:

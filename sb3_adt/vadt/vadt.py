@@ -65,11 +65,13 @@ class VADT(OfflineAlgorithm):
     :param critic_batch_size: critic minibatch size (transitions)
     :param reward_scale: critic rewards are ``reward * reward_scale + reward_shift``
     :param reward_shift: see ``reward_scale`` (e.g. -1 for AntMaze)
-    :param segment_anchor: ``"start"`` (the original DT's and the authors' code's sampling) or ``"end"``:
-        whether the step drawn uniformly starts or ends a training segment. Drawn starts train an episode's first
-        steps, the ones every evaluation begins with, least; drawn ends are the strongest candidate for a faster
-        V-ADT at a small budget, not yet the default (RESULTS.md, "Why the AWR transformers learn slower than DT
-        at the same budget")
+    :param segment_anchor: ``"end"`` (the default) or ``"start"`` (the original DT's and the authors' code's
+        sampling, its default in sb3_adt 0.2.0): whether the step drawn uniformly ends or starts a training
+        segment. Drawn starts train an episode's first ``context_len - 1`` steps, the ones every evaluation begins
+        with, in fewer segments than its middle; drawn ends train every step in the same number of segments (and
+        an episode's last steps less). Measured at a CPU budget on four MuJoCo datasets, 3 seeds each: ends lift
+        walker2d medium-replay far above starts and change no other dataset beyond the seeds' spread (RESULTS.md,
+        "Why the AWR transformers learn slower than DT at the same budget")
     :param download: download a dataset id that is not present locally
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy on creation
@@ -86,6 +88,8 @@ class VADT(OfflineAlgorithm):
         "MultiInputPolicy": VADTPolicy,
     }
     policy: VADTPolicy
+    # Zips saved before segment_anchor existed were trained on drawn segment starts.
+    _former_defaults: ClassVar[dict[str, Any]] = {"segment_anchor": "start"}
 
     def __init__(
         self,
@@ -116,7 +120,7 @@ class VADT(OfflineAlgorithm):
         critic_batch_size: int = 256,
         reward_scale: float = 1.0,
         reward_shift: float = 0.0,
-        segment_anchor: Literal["start", "end"] = "start",
+        segment_anchor: Literal["start", "end"] = "end",
         download: bool = False,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,

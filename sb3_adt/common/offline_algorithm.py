@@ -18,6 +18,7 @@ from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
 from sb3_adt.common import export, save_util
 from sb3_adt.common.datasets import LEGACY_STATE_KEYS, OfflineData
+from sb3_adt.common.online import OnlineFineTuning
 from sb3_adt.common.policies import HierarchicalTransformerPolicy
 from sb3_adt.common.relabel import dataset_tensors, log_loss_weights, relabel_rows
 from sb3_adt.common.samplers import SEGMENT_ANCHORS, SegmentSampler, TransitionSampler
@@ -40,7 +41,7 @@ __all__ = ["WARMUP_FRACTION", "OfflineAlgorithm"]
 SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
 
 
-class OfflineAlgorithm(OfflineTrainingLoop):
+class OfflineAlgorithm(OnlineFineTuning, OfflineTrainingLoop):
     """
     Base of the offline algorithms: a dataset in, ``learn()`` over gradient steps of the low-level transformer.
 

@@ -144,6 +144,12 @@ class DT(OfflineAlgorithm):
         prompts = self.policy.high_level.relabel(states, actions, returns_to_go=rtg)
         return prompts, th.ones(len(states), device=states.device)
 
+    def _relabel_online(self, data: OfflineData, states: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        # Online episodes are labeled with their own returns-to-go (hindsight, as the Online Decision Transformer).
+        rtg = th.as_tensor(returns_to_go(data.rewards, data.episode_starts), device=states.device)
+        prompts = self.policy.high_level.relabel(states, actions, returns_to_go=rtg)
+        return prompts, th.ones(len(states), device=states.device)
+
     def predict(  # type: ignore[override]  # the state is a TransformerContext, not SB3's tuple of arrays
         self,
         observation: np.ndarray | dict[str, np.ndarray],

@@ -118,6 +118,12 @@ class GADT(OfflineAlgorithm):
         "MultiInputPolicy": GADTPolicy,
     }
     policy: GADTPolicy
+    online_refusal: ClassVar[str | None] = (
+        "its critic and its subgoals are trained by hindsight goal relabeling over whole episodes of the dataset "
+        "(GoalSampler), with the reward success - 1 of the relabeled goal rather than the env's reward; online "
+        "episodes would need goal relabeling of the replay buffer too, which is not implemented. Fine-tune VADT or "
+        "IQL online, or train GADT/HIQL offline on a dataset that includes the new episodes."
+    )
 
     def __init__(
         self,

@@ -36,14 +36,19 @@ from test_docs import DOCS, SETUP, code_blocks, python_pages  # noqa: E402
 
 PRELUDE = "import torch; torch.set_num_threads(1)\n"
 #: The gradient-step budgets of the pages' examples, as ``--fractions`` scales them.
+#: The warm-up and the callbacks' frequencies are scaled with them, so that they fall where they did relative to
+#: each run (exact resume needs the warm-up's end, a checkpoint its frequency).
 BUDGETS = [r"(critic_steps=)([\d_]+)", r"(total_timesteps=)([\d_]+)", r"(\.learn\()([\d_]+)(?=[,)])",
-           r"(?m)(^\s*steps = )([\d_]+)$"]  # fmt: skip
+           r"(?m)(^\s*steps = )([\d_]+)$", r"(warmup_steps=)([\d_]+)", r"(save_freq=)([\d_]+)",
+           r"(eval_freq=)([\d_]+)"]  # fmt: skip
 
 
 def scale_budgets(code: str, fraction: float) -> str:
-    """``code`` with every gradient-step budget multiplied by ``fraction`` (at least 2 steps)."""
+    """``code`` with every gradient-step budget multiplied by ``fraction`` (at least 2 steps; a warm-up at least 1)."""
     for pattern in BUDGETS:
-        code = re.sub(pattern, lambda m: f"{m.group(1)}{max(2, round(int(m.group(2)) * fraction))}", code)
+        least = 2 if "steps" in pattern or "learn" in pattern else 1
+        code = re.sub(pattern, lambda m, least=least: f"{m.group(1)}{max(least, round(int(m.group(2)) * fraction))}",
+                      code)  # fmt: skip
     return code
 
 

@@ -64,6 +64,21 @@ def code_blocks(text: str) -> list[tuple[str, str]]:
     return blocks
 
 
+def prose(text: str) -> str:
+    """A page without its code blocks (the directive and its indented body)."""
+    kept, lines, i = [], text.splitlines(), 0
+    while i < len(lines):
+        match = _DIRECTIVE.match(lines[i])
+        if not match:
+            kept.append(lines[i])
+            i += 1
+            continue
+        indent, i = len(match.group(1)), i + 1
+        while i < len(lines) and (not lines[i].strip() or len(lines[i]) - len(lines[i].lstrip()) > indent):
+            i += 1
+    return "\n".join(kept)
+
+
 def pages() -> list[pathlib.Path]:
     return sorted(p for p in DOCS.rglob("*.rst") if "_build" not in p.parts)
 
@@ -139,3 +154,19 @@ def test_site_builds_without_warnings(tmp_path):
     )  # fmt: skip
     assert proc.returncode == 0, f"{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
     assert (tmp_path / "html" / "index.html").is_file()
+
+
+#: A stated run time: "about 3 min", "under 40 s", "about 1.5 h" (measured by ``speed/doc_snippet_times.py``).
+RUN_TIME = re.compile(r"\b(about|under) \d+(\.\d+)? (s|min|h)\b")
+
+
+def test_pages_that_train_state_how_long_their_examples_run():
+    # Budgets differ by orders of magnitude between pages (seconds of critic to a quarter of an hour), and a
+    # reader copying an example should know which before running it.
+    silent = []
+    for page in python_pages():
+        text = page.read_text()
+        code = "\n".join(body for language, body in code_blocks(text) if language == "python")
+        if ".learn(" in code and not RUN_TIME.search(prose(text)):
+            silent.append(str(page.relative_to(DOCS)))
+    assert not silent, f"pages whose examples train without a stated run time: {silent}"

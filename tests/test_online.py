@@ -89,7 +89,10 @@ def critic_td_error(model, data):
 # ---- the learning signal -----------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("algorithm", ALGORITHMS, ids=lambda cls: cls.__name__)
+# V-ADT's run is the longest (about 25 s): it runs with the slow tests, IQL's and DT's in the default run.
+@pytest.mark.parametrize(
+    "algorithm", [pytest.param(VADT, marks=pytest.mark.slow), IQL, DT], ids=lambda cls: cls.__name__
+)
 def test_online_episodes_reach_the_critic_and_the_actor(algorithm, d_only):
     """
     The dataset starts at d, the env at a; the exploration noise pushes the actions off the actor's. The same run

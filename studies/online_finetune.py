@@ -1,13 +1,21 @@
 """
-Offline-to-online fine-tuning (``learn_online``) against SB3's SAC from scratch, on the stitch task and Pendulum.
+Offline-to-online fine-tuning (``learn_online``) against SB3's SAC from scratch, on the stitch task, Pendulum and
+a MuJoCo dataset of the ``cpu`` suite.
 
-For each seed: V-ADT and IQL are trained offline (the ``quick`` suite's budgets and domain settings), evaluated,
-fine-tuned for ``--online-steps`` env steps and evaluated again; SAC (SB3's defaults, ``learning_starts`` 100) is
-trained for the same number of env steps from scratch and evaluated. The table gives the mean return over
-``--eval-episodes`` episodes, mean ± std over the seeds; ``results.json`` in ``--out`` keeps every figure.
+For each seed: V-ADT and IQL are trained offline with the budgets and settings of the benchmark suite the task
+comes from (``quick`` for stitch and Pendulum, ``cpu`` for the MuJoCo row), evaluated, fine-tuned for
+``--online-steps`` env steps and evaluated again on the same evaluation episodes (the same env seed), so that the
+gain is paired by seed; SAC (SB3's defaults, ``learning_starts`` 100) is trained for the same number of env steps
+from scratch and evaluated. The table gives mean ± std over the seeds of the return (the normalized score on the
+MuJoCo row) and of the paired gain, online minus offline.
 
     OMP_NUM_THREADS=1 python studies/online_finetune.py --tasks stitch pendulum --seeds 0 1 2 \\
-        --online-steps 20000 --out benchmark_results/online
+        --online-steps 2000 --out benchmark_results/online/stitch-pendulum
+
+Every finished run is appended to ``results.json`` in ``--out`` at once, and a rerun skips the runs found there,
+so a study stopped part-way goes on where it stopped (a run in progress starts again). Critics are cached in
+``--critic-dir`` as the benchmark runner caches them, so V-ADT and IQL, whose critic settings are the same,
+pretrain one critic per (dataset, seed) between them, and a run started again does not pretrain it again.
 
 ``--smoke`` cuts every budget to seconds (a check that the script runs, not a result).
 """
@@ -27,100 +35,134 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_adt import IQL, VADT
-from sb3_adt.benchmark.suites import SUITES, ensure_dataset
-from sb3_adt.common.datasets import OfflineData
+from sb3_adt.benchmark.suites import SUITES, load_offline_data
+from sb3_adt.benchmark.training import build_kwargs, pretrain_or_load_critic, reward_scale_of
 from sb3_adt.common.evaluation import evaluate_policy
 
-#: The evaluation (and fine-tuning) env of each task.
-ENVS = {"stitch": "sb3_adt/Stitch-v0", "pendulum": "Pendulum-v1"}
+#: Each task's suite and dataset in it (the smoke suite's stand-in for a quick check).
+TASKS = {
+    "stitch": ("quick", "stitch"),
+    "pendulum": ("quick", "pendulum"),
+    "halfcheetah-medium-replay": ("cpu", "halfcheetah-medium-replay"),
+}
 ALGORITHMS = {"vadt": VADT, "iql": IQL}
+#: The tasks whose table gives the normalized score (D4RL's, from the dataset's reference scores).
+NORMALIZED = ("halfcheetah-medium-replay",)
 
 
-def offline_settings(task: str, algorithm: str, smoke: bool) -> tuple[dict[str, Any], int]:
-    """The constructor arguments and offline gradient steps of ``algorithm`` on ``task`` (the ``quick`` suite's)."""
-    suite = SUITES["smoke" if smoke else "quick"]
-    spec = SUITES["quick"].datasets[task]
-    kwargs: dict[str, Any] = {**spec.settings(algorithm), "critic_steps": suite.critic_steps}
-    common = dict(suite.common)
-    if algorithm == "iql":
-        kwargs.update(batch_size=common["batch_size"], critic_batch_size=common["critic_batch_size"])
-        kwargs["policy_kwargs"] = dict(net_arch=suite.mlp["net_arch"])
-    else:
-        kwargs.update(common, policy_kwargs=dict(suite.transformer))
-    return kwargs, suite.steps
+def task_setup(task: str, smoke: bool) -> tuple[Any, Any]:
+    """The suite and dataset spec of ``task`` (``--smoke`` takes the smoke suite's budgets and small datasets)."""
+    suite_name, dataset = TASKS[task]
+    if smoke:
+        smoke_suite = SUITES["smoke"]
+        spec = smoke_suite.datasets.get(dataset, SUITES[suite_name].datasets[dataset])
+        return smoke_suite, spec
+    return SUITES[suite_name], SUITES[suite_name].datasets[dataset]
 
 
-def score(model: Any, task: str, episodes: int, seed: int) -> float:
-    env = make_vec_env(ENVS[task], n_envs=1, seed=10_000 + seed)
+def score(model: Any, env_id: str, episodes: int, seed: int) -> float:
+    """Mean return over ``episodes`` from the env seeded with ``10_000 + seed``."""
+    env = make_vec_env(env_id, n_envs=1, seed=10_000 + seed)
     return float(evaluate_policy(model, env, n_eval_episodes=episodes)[0])
 
 
+def normalized(value: float | None, refs: tuple[float, float] | None) -> float | None:
+    return None if value is None or refs is None else 100.0 * (value - refs[0]) / (refs[1] - refs[0])
+
+
 def run_adt(task: str, algorithm: str, seed: int, args: argparse.Namespace) -> dict[str, Any]:
-    spec = SUITES["smoke" if args.smoke else "quick"].datasets[task]
-    data = OfflineData.from_minari(ensure_dataset(spec))
-    kwargs, steps = offline_settings(task, algorithm, args.smoke)
-    model = ALGORITHMS[algorithm](dataset=data, env=make_vec_env(ENVS[task], n_envs=1, seed=seed), seed=seed, **kwargs)
+    suite, spec = task_setup(task, args.smoke)
+    data, eval_spec, refs = load_offline_data(spec)
+    kwargs = build_kwargs(suite, algorithm, spec, seed)
+    scale = reward_scale_of(spec, data)
+    if scale is not None:
+        kwargs["reward_scale"] = scale
+    env_id = eval_spec.id
+    model = ALGORITHMS[algorithm](dataset=data, env=make_vec_env(env_id, n_envs=1, seed=seed), **kwargs)
     start = time.time()
-    model.learn(steps)
-    offline = score(model, task, args.eval_episodes, seed)
+    cached = pretrain_or_load_critic(model, args.critic_dir, spec.dataset_id, seed)
+    model.learn(suite.steps)
+    offline = score(model, env_id, args.eval_episodes, seed)
     action_dim = int(np.prod(model.action_space.shape))
     noise = NormalActionNoise(np.zeros(action_dim), args.noise * np.ones(action_dim))
     model.learn_online(
         args.online_steps, online_fraction=args.online_fraction, utd_ratio=args.utd_ratio, action_noise=noise,
-        relabel_interval=args.relabel_interval, buffer_size=args.online_steps,
+        relabel_interval=args.relabel_interval, buffer_size=max(args.online_steps, 1_000),
     )  # fmt: skip
-    online = score(model, task, args.eval_episodes, seed)
-    return {"offline": offline, "online": online, "seconds": time.time() - start}
+    online = score(model, env_id, args.eval_episodes, seed)
+    return {
+        "offline": offline, "online": online, "offline_normalized": normalized(offline, refs),
+        "online_normalized": normalized(online, refs), "critic_cached": cached, "seconds": time.time() - start,
+    }  # fmt: skip
 
 
 def run_sac(task: str, seed: int, args: argparse.Namespace) -> dict[str, Any]:
+    _, spec = task_setup(task, args.smoke)
+    _, eval_spec, refs = load_offline_data(spec)
     start = time.time()
-    model = SAC("MlpPolicy", make_vec_env(ENVS[task], n_envs=1, seed=seed), learning_starts=100, seed=seed)
+    model = SAC("MlpPolicy", make_vec_env(eval_spec.id, n_envs=1, seed=seed), learning_starts=100, seed=seed)
     model.learn(args.online_steps)
-    return {"offline": None, "online": score(model, task, args.eval_episodes, seed), "seconds": time.time() - start}
+    online = score(model, eval_spec.id, args.eval_episodes, seed)
+    return {
+        "offline": None, "online": online, "offline_normalized": None, "online_normalized": normalized(online, refs),
+        "seconds": time.time() - start,
+    }  # fmt: skip
 
 
 def table(results: list[dict[str, Any]], online_steps: int) -> str:
     def cell(values: list[float | None]) -> str:
         kept = [v for v in values if v is not None]
-        return f"{np.mean(kept):.2f} ± {np.std(kept):.2f}" if kept else "-"
+        return f"{np.mean(kept):.1f} ± {np.std(kept):.1f}" if kept else "-"
 
-    lines = [f"| task | algorithm | offline | after {online_steps:,} online steps | seeds |", "|---|---|---|---|---|"]
-    keys = sorted({(r["task"], r["algorithm"]) for r in results})
-    for task, algorithm in keys:
+    lines = [
+        f"| task | algorithm | offline | after {online_steps:,} online steps | gain (paired by seed) | seeds |",
+        "|---|---|---|---|---|---|",
+    ]
+    for task, algorithm in sorted({(r["task"], r["algorithm"]) for r in results}):
         rows = [r for r in results if (r["task"], r["algorithm"]) == (task, algorithm)]
-        offline, online = cell([r["offline"] for r in rows]), cell([r["online"] for r in rows])
-        lines.append(f"| {task} | {algorithm} | {offline} | {online} | {len(rows)} |")
+        # MuJoCo rows in normalized score, the others in return.
+        key = "_normalized" if rows[0].get("online_normalized") is not None and task in NORMALIZED else ""
+        offline, online = [r[f"offline{key}"] for r in rows], [r[f"online{key}"] for r in rows]
+        gains = [b - a if a is not None else None for a, b in zip(offline, online, strict=True)]
+        offline, online = cell(offline), cell(online)
+        lines.append(f"| {task} | {algorithm} | {offline} | {online} | {cell(gains)} | {len(rows)} |")
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tasks", nargs="+", default=["stitch", "pendulum"], choices=sorted(ENVS))
+    parser.add_argument("--tasks", nargs="+", default=["stitch", "pendulum"], choices=sorted(TASKS))
     parser.add_argument("--algorithms", nargs="+", default=["vadt", "iql", "sac"], choices=["vadt", "iql", "sac"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--online-steps", type=int, default=20_000)
     parser.add_argument("--online-fraction", type=float, default=0.5)
     parser.add_argument("--utd-ratio", type=float, default=1.0)
-    parser.add_argument("--relabel-interval", type=int, default=1_000)
+    parser.add_argument("--relabel-interval", type=int, default=100, help="learn_online's (its default)")
     parser.add_argument("--noise", type=float, default=0.1, help="std of the Gaussian action noise (scaled actions)")
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--out", type=Path, default=Path("benchmark_results/online"))
+    parser.add_argument("--critic-dir", type=Path, default=None, help="critic cache (default: OUT/critics)")
     parser.add_argument("--smoke", action="store_true", help="tiny budgets: checks that it runs")
     args = parser.parse_args(argv)
     if args.smoke:
-        args.online_steps, args.eval_episodes, args.relabel_interval = 200, 2, 100
+        args.online_steps, args.eval_episodes = 200, 2
+    args.critic_dir = args.critic_dir or args.out / "critics"
     th.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
-    results = []
+    path = args.out / "results.json"
+    results: list[dict[str, Any]] = json.loads(path.read_text()) if path.exists() else []
+    done = {(r["task"], r["algorithm"], r["seed"], r["online_steps"]) for r in results}
     for task in args.tasks:
         for seed in args.seeds:
             for algorithm in args.algorithms:
+                if (task, algorithm, seed, args.online_steps) in done:
+                    continue
                 run = run_sac(task, seed, args) if algorithm == "sac" else run_adt(task, algorithm, seed, args)
-                results.append({"task": task, "algorithm": algorithm, "seed": seed, **run})
+                results.append({"task": task, "algorithm": algorithm, "seed": seed,
+                                "online_steps": args.online_steps, **run})  # fmt: skip
                 print(json.dumps(results[-1]), flush=True)
-                (args.out / "results.json").write_text(json.dumps(results, indent=2))
-    print(table(results, args.online_steps))
+                path.write_text(json.dumps(results, indent=2))
+    print(table([r for r in results if r["online_steps"] == args.online_steps], args.online_steps))
 
 
 if __name__ == "__main__":

@@ -190,7 +190,7 @@ class OnlineFineTuning:
         action_noise: ActionNoise | None = None,
         learning_starts: int = 0,
         train_freq: int | tuple[int, str] = 1,
-        relabel_interval: int = 1_000,
+        relabel_interval: int = 100,
     ) -> SelfOnline:
         """
         Fine-tune in the env for ``total_timesteps`` env steps (summed over the envs of a VecEnv).
@@ -203,6 +203,13 @@ class OnlineFineTuning:
         taken, each a critic step (V-ADT, IQL) and an actor step on batches of which ``online_fraction`` is online
         rows and the rest offline ones. The critic sees a new episode at its next step; the actor's segments are
         relabeled with the current critic every ``relabel_interval`` env steps.
+
+        Why relabel often: the policy acts on the prompt of the critic it has now, but its actor was trained on the
+        prompts of the critic at the last relabeling. While the critic trains on online data its values move (they
+        rise where the online episodes gather), so between relabelings the prompt at acting time drifts beyond the
+        prompts the actor was trained on, and the episodes it collects then teach that drift on. Relabeling every
+        1,000 env steps broke V-ADT's stitch policy this way, and every 100 kept it (the measurement is in
+        RESULTS.md, "Offline-to-online"); a relabeling costs a forward pass of the critic over every row.
 
         ``num_timesteps`` counts env steps here (SB3's online meaning), as do callbacks, the progress bar,
         ``learning_starts`` and the learning-rate schedule's progress; ``_n_updates`` goes on counting actor steps.
@@ -228,7 +235,8 @@ class OnlineFineTuning:
         :param action_noise: SB3 action noise added to the actions (exploration), None for none
         :param learning_starts: env steps collected before the first gradient step
         :param train_freq: train every this many env steps, or ``(n, "episode")`` every n episodes (SB3's)
-        :param relabel_interval: env steps between two relabelings of the actor's segments with the critic
+        :param relabel_interval: env steps between two relabelings of the actor's segments with the critic (with
+            ``utd_ratio`` it bounds the critic steps between the prompts the actor trains on and those it acts on)
         :return: the model
         """
         if self.online_refusal is not None:

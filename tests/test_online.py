@@ -113,6 +113,30 @@ def test_online_episodes_reach_the_critic_and_the_actor(algorithm, d_only):
         assert mixed._online_critic_updates == control._online_critic_updates == 2 * 200
 
 
+def test_the_prompts_v_adt_acts_on_stay_those_its_actor_trains_on(d_only):
+    """
+    V-ADT acts on the value prompt of its current critic, while its actor trains on the prompts of the last
+    relabeling; fine-tuning moves the critic, so the two drift apart between relabelings (the drift that broke the
+    stitch policy at a relabeling every 1,000 env steps). With the default interval, after 300 env steps the
+    actor's prompts are within a few critic steps of the acting ones; never relabeled, they lag 300 critic steps.
+    """
+
+    def drift(**kwargs):
+        model = model_of(VADT, d_only)
+        model.learn(20)
+        model.learn_online(300, action_noise=noise(), **kwargs)
+        sampler = model._segment_sampler  # the offline segments: what offline learn() goes on from
+        with th.no_grad():
+            acting = model.policy.high_level(sampler.states).reshape(sampler.prompts.shape)
+        return float((acting - sampler.prompts).abs().max()), float(sampler.prompts.std())
+
+    default, spread = drift()
+    never, _ = drift(relabel_interval=10**6)
+    print(f"prompt drift {default:.4f} (default) against {never:.4f} (never relabeled), prompt std {spread:.4f}")
+    assert never > 0.05 * spread, "the critic moved in fine-tuning"
+    assert default < 0.25 * never, (default, never)
+
+
 def test_the_context_records_the_action_taken_and_dt_gets_its_rewards(d_only):
     for algorithm in (VADT, DT):
         model = model_of(algorithm, d_only, env=DummyVecEnv([lambda: gym.make(STITCH_ENV_ID)] * 2))

@@ -7,7 +7,7 @@ import minari
 import numpy as np
 import pytest
 import torch as th
-from stable_baselines3.common.callbacks import CheckpointCallback
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.noise import NormalActionNoise
@@ -117,24 +117,34 @@ def test_the_prompts_v_adt_acts_on_stay_those_its_actor_trains_on(d_only):
     """
     V-ADT acts on the value prompt of its current critic, while its actor trains on the prompts of the last
     relabeling; fine-tuning moves the critic, so the two drift apart between relabelings (the drift that broke the
-    stitch policy at a relabeling every 1,000 env steps). With the default interval, after 300 env steps the
-    actor's prompts are within a few critic steps of the acting ones; never relabeled, they lag 300 critic steps.
+    stitch policy at a relabeling every 1,000 env steps). Measured at every env step: with the default interval
+    the largest drift is a fraction of the one of a run never relabeled; and the run ends relabeled.
     """
 
-    def drift(**kwargs):
-        model = model_of(VADT, d_only)
+    class Drift(BaseCallback):
+        largest = 0.0
+
+        def _on_step(self) -> bool:
+            sampler = self.model._segment_sampler  # between steps, the offline segments
+            with th.no_grad():
+                acting = self.model.policy.high_level(sampler.states).reshape(sampler.prompts.shape)
+            self.largest = max(self.largest, float((acting - sampler.prompts).abs().max()))
+            return True
+
+    def largest_drift(**kwargs):
+        model, drift = model_of(VADT, d_only), Drift()
         model.learn(20)
-        model.learn_online(300, action_noise=noise(), **kwargs)
-        sampler = model._segment_sampler  # the offline segments: what offline learn() goes on from
+        model.learn_online(600, action_noise=noise(), callback=drift, **kwargs)
+        assert drift.n_calls == 600
+        sampler = model._segment_sampler
         with th.no_grad():
             acting = model.policy.high_level(sampler.states).reshape(sampler.prompts.shape)
-        return float((acting - sampler.prompts).abs().max()), float(sampler.prompts.std())
+        th.testing.assert_close(acting, sampler.prompts, msg="relabeled at the end")
+        return drift.largest
 
-    default, spread = drift()
-    never, _ = drift(relabel_interval=10**6)
-    print(f"prompt drift {default:.4f} (default) against {never:.4f} (never relabeled), prompt std {spread:.4f}")
-    assert never > 0.05 * spread, "the critic moved in fine-tuning"
-    assert default < 0.25 * never, (default, never)
+    default, never = largest_drift(), largest_drift(relabel_interval=10**6)
+    print(f"largest prompt drift {default:.4f} (default interval) against {never:.4f} (never relabeled)")
+    assert default < 0.5 * never, (default, never)
 
 
 def test_the_context_records_the_action_taken_and_dt_gets_its_rewards(d_only):
@@ -208,6 +218,37 @@ def test_save_and_load_of_an_online_run_with_its_replay_buffer(algorithm, d_only
     assert loaded.replay_buffer.episode_lengths == model.replay_buffer.episode_lengths
     loaded.learn_online(40, reset_num_timesteps=False)  # goes on from the loaded buffer
     assert loaded.num_timesteps == 140 and loaded.replay_buffer.n_episodes == 7
+
+
+@pytest.mark.parametrize("with_noise", [False, True], ids=["no_noise", "noise"])
+@pytest.mark.parametrize("algorithm", ALGORITHMS, ids=lambda cls: cls.__name__)
+def test_a_saved_online_run_resumes_exactly(algorithm, with_noise, d_only, tmp_path):
+    """
+    Saved with its buffer part-way, loaded and fine-tuned on in a new env, a run equals the one that went on
+    without the save in the same new env: the weights, the optimizers, the buffer. The episodes in progress at the
+    save are dropped in both (a new env starts new episodes); the action noise's numpy draws are resumed.
+    """
+
+    def env(seed):
+        return make_vec_env(STITCH_ENV_ID, n_envs=1, seed=seed)
+
+    def settings():
+        return dict(action_noise=noise() if with_noise else None, relabel_interval=30)
+
+    straight = model_of(algorithm, d_only)
+    straight.learn_online(110, env=env(1), **settings())  # 5 episodes and 10 steps of a sixth
+    straight.save(tmp_path / "model.zip")
+    straight.save_replay_buffer(tmp_path / "buffer")
+    straight.learn_online(90, env=env(2), reset_num_timesteps=False, **settings())
+    resumed = algorithm.load(tmp_path / "model.zip", dataset=d_only)
+    np.random.seed(12345)  # whatever the process drew since, the resumed run draws the saved run's noise
+    resumed.load_replay_buffer(tmp_path / "buffer.pkl")
+    resumed.learn_online(90, env=env(2), reset_num_timesteps=False, **settings())
+    assert differing(resumed, straight) == []
+    ours, theirs = resumed.replay_buffer.as_data(), straight.replay_buffer.as_data()
+    assert resumed.replay_buffer.n_episodes == 9
+    for name in OnlineBuffer._FIELDS:
+        assert getattr(ours, name).tobytes() == getattr(theirs, name).tobytes(), name
 
 
 @pytest.mark.parametrize("algorithm", [VADT, DT], ids=lambda cls: cls.__name__)

@@ -216,10 +216,13 @@ class OnlineFineTuning:
         Unlike SB3, the steps before ``learning_starts`` are the policy's, not uniform random actions: the policy
         is pretrained, and exploring is the job of ``action_noise``.
 
-        Saving: ``save`` holds the weights, optimizers and counters as after offline training, and
-        ``save_replay_buffer`` the online episodes; both load back exactly. Exact resume (one run equal to a run
-        saved and continued) does not hold online: the env's state, its episodes in progress, the action noise's
-        state and the online samplers' draws are not saved, and a loaded model starts new episodes.
+        Saving: ``save`` holds the weights, optimizers, counters and random state, and ``save_replay_buffer`` the
+        online episodes; both load back exactly, and a run loaded and continued in a new env equals the saved run
+        continued in the same new env (the weights, the optimizers and the buffer to the last bit). An env's state
+        cannot be saved, so the episodes in progress at the save are dropped and the new env starts new episodes,
+        as the uninterrupted run does when it is given a new env. Each call ends with the actor's segments
+        relabeled by the final critic, as a loaded model's are; numpy's global generator, which SB3's action noise
+        draws from, is saved and resumed with torch's.
 
         :param total_timesteps: env steps to take
         :param env: the env to fine-tune in (default: the model's); its spaces must be the dataset's, and it is
@@ -286,6 +289,8 @@ class OnlineFineTuning:
         resumed, self._pending_rng_state = self._pending_rng_state, None
         if resumed is not None:
             save_util.restore_torch_rng_state(resumed, self.device)
+            if resumed.get("numpy") is not None:  # older zips lack it
+                save_util.restore_numpy_rng_state(resumed["numpy"])
         if self._segment_sampler is None:
             self._segment_sampler = self._make_segment_sampler()  # type: ignore[attr-defined]
             if resumed is not None and resumed.get("segment_sampler") is not None:
@@ -298,6 +303,10 @@ class OnlineFineTuning:
         try:
             self._fine_tune(cb, rollout, trainer, total_timesteps, log_interval, utd_ratio, action_noise,
                             learning_starts, frequency, unit, relabel_interval)  # fmt: skip
+            if trainer.has_critic:
+                # The model ends labeled by the critic it ends with, as a loaded model is: the prompts it acts on
+                # are those its actor goes on training on, and a saved run resumes exactly.
+                trainer.relabel(online=False)
         finally:
             # Offline training goes on from the offline part of the mix (relabeled by the fine-tuned critic).
             self._segment_sampler = trainer.segments.offline
@@ -445,7 +454,7 @@ class _Trainer:
         self._critic_seen = -1
         self.relabel(offline=False)  # the offline segments were just labeled by the current critic
 
-    def relabel(self, offline: bool = True) -> None:
+    def relabel(self, offline: bool = True, online: bool = True) -> None:
         """
         Relabel the actor's segments, offline and online, with the current critic (DT's offline prompts never
         change, so only its online part is rebuilt).
@@ -459,7 +468,7 @@ class _Trainer:
         if self.has_critic and offline:
             self.segments.offline = carry_rng(model._make_segment_sampler(), self.segments.offline)
             model._segment_sampler = self.segments.offline
-        if buffer is not None and buffer.n_episodes:
+        if online and buffer is not None and buffer.n_episodes:
             self.segments.online = model._online_segment_sampler(buffer.as_data(), self.segments.online)
 
     def update(self) -> dict[str, Any]:

@@ -36,6 +36,7 @@ import zipfile
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, cast
 
+import numpy as np
 import torch as th
 
 from sb3_adt.common.validation import ENV_HINT
@@ -157,12 +158,28 @@ def torch_rng_state(device: th.device) -> dict[str, str]:
 
 def training_rng_state(device: th.device, segment_sampler: Any | None) -> dict[str, Any]:
     """
-    The random state training continues from, JSON-serializable: torch's generators (:func:`torch_rng_state`) and
-    the segment sampler's (None before it is made).
+    The random state training continues from, JSON-serializable: torch's generators (:func:`torch_rng_state`),
+    the segment sampler's (None before it is made) and numpy's global one (:func:`numpy_rng_state`).
     """
     state: dict[str, Any] = torch_rng_state(device)
     state["segment_sampler"] = None if segment_sampler is None else segment_sampler.get_rng_state()
+    state["numpy"] = numpy_rng_state()
     return state
+
+
+def numpy_rng_state() -> dict[str, Any]:
+    """
+    Numpy's global generator, JSON-serializable. Offline training never draws from it, but SB3's action noise
+    (``NormalActionNoise``, ``OrnsteinUhlenbeckActionNoise``) does, so ``learn_online`` resumes it.
+    """
+    state = np.random.get_state(legacy=False)
+    return {**state, "state": {"key": state["state"]["key"].tolist(), "pos": int(state["state"]["pos"])}}
+
+
+def restore_numpy_rng_state(state: dict[str, Any]) -> None:
+    """Set numpy's global generator to a :func:`numpy_rng_state`."""
+    inner = {"key": np.asarray(state["state"]["key"], dtype=np.uint32), "pos": state["state"]["pos"]}
+    np.random.set_state({**state, "state": inner})
 
 
 def restore_torch_rng_state(state: dict[str, Any], device: th.device) -> None:

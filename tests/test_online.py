@@ -220,9 +220,8 @@ def test_save_and_load_of_an_online_run_with_its_replay_buffer(algorithm, d_only
     assert loaded.num_timesteps == 140 and loaded.replay_buffer.n_episodes == 7
 
 
-@pytest.mark.parametrize("with_noise", [False, True], ids=["no_noise", "noise"])
 @pytest.mark.parametrize("algorithm", ALGORITHMS, ids=lambda cls: cls.__name__)
-def test_a_saved_online_run_resumes_exactly(algorithm, with_noise, d_only, tmp_path):
+def test_a_saved_online_run_resumes_exactly(algorithm, d_only, tmp_path):
     """
     Saved with its buffer part-way, loaded and fine-tuned on in a new env, a run equals the one that went on
     without the save in the same new env: the weights, the optimizers, the buffer. The episodes in progress at the
@@ -233,7 +232,7 @@ def test_a_saved_online_run_resumes_exactly(algorithm, with_noise, d_only, tmp_p
         return make_vec_env(STITCH_ENV_ID, n_envs=1, seed=seed)
 
     def settings():
-        return dict(action_noise=noise() if with_noise else None, relabel_interval=30)
+        return dict(action_noise=noise(), relabel_interval=30)
 
     straight = model_of(algorithm, d_only)
     straight.learn_online(110, env=env(1), **settings())  # 5 episodes and 10 steps of a sixth

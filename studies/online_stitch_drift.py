@@ -72,10 +72,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmark_results/online/stitch-drift"))
     args = parser.parse_args(argv)
     th.set_num_threads(1)
-    args.out.mkdir(parents=True, exist_ok=True)
     suite, spec = SUITES["quick"], SUITES["quick"].datasets["stitch"]
     data, _, _ = load_offline_data(spec)
-    path, zip_path = args.out / f"seed{args.seed}.json", args.out / f"offline-seed{args.seed}.zip"
+    folder = args.out / f"seed_{args.seed}"
+    folder.mkdir(parents=True, exist_ok=True)
+    path, zip_path = folder / "results.json", folder / "offline.zip"
     results: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
     if not zip_path.exists():
         model = VADT(dataset=data, env=make_vec_env(ENV, n_envs=1, seed=args.seed),

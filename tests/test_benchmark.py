@@ -10,7 +10,7 @@ import pytest
 import torch as th
 
 from sb3_adt.benchmark.report import diagnostics_table, markdown_table
-from sb3_adt.benchmark.runner import RunResult, build_kwargs
+from sb3_adt.benchmark.runner import RunResult, build_kwargs, load_results, write_result
 from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, algorithm_applies, import_object
 
 
@@ -39,6 +39,20 @@ def test_markdown_table_mean_and_std_over_seeds():
     table = markdown_table(results, "test")
     assert "| dataset | vadt | dt | iql |" in table
     assert "85.0 ± 5.0" in table and "-3.0 *" in table and "(1 failed)" in table
+
+
+def test_an_evaluation_closing_a_remainder_chunk_is_dropped_when_results_load(tmp_path):
+    """A run evaluated at 6666, 13332, 19998 and 20000 keeps three evaluations, the one at 19998 as its final."""
+    kept = RunResult("d3rlpy-iql", "stitch", "x", 0, steps=[6666, 13332, 19998, 20000],
+                     mean_returns=[1.0, 2.0, 3.0, 4.0], final_returns=[4.0, 4.0], final_return=4.0)  # fmt: skip
+    regular = RunResult("vadt", "stitch", "x", 0, steps=[1000, 2000, 3000], mean_returns=[1.0, 2.0, 3.0],
+                        final_returns=[3.0], final_return=3.0)  # fmt: skip
+    for result in (kept, regular):
+        write_result(result, tmp_path / "runs" / result.algorithm / "stitch" / "seed_0")
+    loaded = {r.algorithm: r for r in load_results(tmp_path)}
+    assert loaded["d3rlpy-iql"].steps == [6666, 13332, 19998] and loaded["d3rlpy-iql"].mean_returns == [1, 2, 3]
+    assert loaded["d3rlpy-iql"].final_return == 3.0 and loaded["d3rlpy-iql"].final_returns == [3.0]
+    assert loaded["vadt"].steps == [1000, 2000, 3000] and loaded["vadt"].final_returns == [3.0]
 
 
 def test_diagnostics_table_marks_a_number_without_rows_instead_of_printing_nan():

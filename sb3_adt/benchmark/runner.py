@@ -49,8 +49,29 @@ def load_results(out: str | os.PathLike) -> list[RunResult]:
     results = []
     for path in sorted(Path(out).glob(f"runs/*/*/seed_*/{RESULT_FILE}")):
         raw = json.loads(path.read_text())
-        results.append(RunResult(**{k: v for k, v in raw.items() if k in known}))
+        results.append(drop_remainder_evaluation(RunResult(**{k: v for k, v in raw.items() if k in known})))
     return results
+
+
+def drop_remainder_evaluation(result: RunResult) -> RunResult:
+    """
+    ``result`` without an evaluation that closes a chunk under half the evaluation interval long, the one before
+    it taken as the final one. The d3rlpy IQL runs kept from before the peers evaluated at the package's fractions
+    of the budget were evaluated at steps 6666, 13332, 19998 and 20000 (``total // n`` left a 2-step chunk): their
+    last policy was counted twice over the evaluations, and met other reset states than the other runs' last.
+    """
+    steps = result.steps
+    if len(steps) < 3 or len(result.mean_returns) != len(steps):
+        return result
+    if steps[-1] - steps[-2] >= 0.5 * (steps[-2] - steps[-3]):
+        return result
+    result.steps, result.mean_returns = steps[:-1], result.mean_returns[:-1]
+    result.normalized = result.normalized[:-1] if result.normalized else result.normalized
+    # The episodes of the kept evaluation are not in result.json, their mean is: a mean of normalized returns is
+    # the normalized mean.
+    result.final_return = result.mean_returns[-1]
+    result.final_returns = [result.final_return]
+    return result
 
 
 def peers_available() -> bool:

@@ -69,7 +69,7 @@ class VADT(OfflineAlgorithm):
         sampling, its default in sb3_adt 0.2.0): whether the step drawn uniformly ends or starts a training
         segment. Drawn starts train an episode's first ``context_len - 1`` steps, the ones every evaluation begins
         with, in fewer segments than its middle; drawn ends train every step in the same number of segments (and
-        an episode's last steps less). Measured at a CPU budget on four MuJoCo datasets, 3 seeds each: ends lift
+        an episode's last steps less). Measured at a CPU budget on five MuJoCo datasets, 3 seeds each: ends lift
         walker2d medium-replay far above starts and change no other dataset beyond the seeds' spread (RESULTS.md,
         "Why the AWR transformers learn slower than DT at the same budget")
     :param download: download a dataset id that is not present locally

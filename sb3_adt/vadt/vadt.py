@@ -70,8 +70,9 @@ class VADT(OfflineAlgorithm):
         segment. Drawn starts train an episode's first ``context_len - 1`` steps, the ones every evaluation begins
         with, in fewer segments than its middle; drawn ends train every step in the same number of segments (and
         an episode's last steps less). Measured at a CPU budget on five MuJoCo datasets, 3 seeds each: ends lift
-        walker2d medium-replay far above starts and change no other dataset beyond the seeds' spread (RESULTS.md,
-        "Why the AWR transformers learn slower than DT at the same budget")
+        walker2d medium-replay far above starts and change no other dataset beyond the seeds' spread; on the
+        stitch task, whose episodes are no longer than the context, they finish lower (RESULTS.md, "Why the AWR
+        transformers learn slower than DT at the same budget")
     :param download: download a dataset id that is not present locally
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy on creation

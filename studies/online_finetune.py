@@ -109,23 +109,29 @@ def run_sac(task: str, seed: int, args: argparse.Namespace) -> dict[str, Any]:
     }  # fmt: skip
 
 
-def table(results: list[dict[str, Any]], online_steps: int) -> str:
+def table(results: list[dict[str, Any]]) -> str:
+    """The RESULTS.md table: per task, online budget and algorithm, the seeds' values and their mean ± std."""
+
     def cell(values: list[float | None]) -> str:
         kept = [v for v in values if v is not None]
-        return f"{np.mean(kept):.1f} ± {np.std(kept):.1f}" if kept else "-"
+        if not kept:
+            return "-"
+        return " / ".join(f"{v:.1f}" for v in kept) + f" ({np.mean(kept):.1f} ± {np.std(kept):.1f})"
 
     lines = [
-        f"| task | algorithm | offline | after {online_steps:,} online steps | gain (paired by seed) | seeds |",
-        "|---|---|---|---|---|---|",
+        "| task | online steps | algorithm | offline | after fine-tuning | paired gain | seeds |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for task, algorithm in sorted({(r["task"], r["algorithm"]) for r in results}):
-        rows = [r for r in results if (r["task"], r["algorithm"]) == (task, algorithm)]
-        # MuJoCo rows in normalized score, the others in return.
-        key = "_normalized" if rows[0].get("online_normalized") is not None and task in NORMALIZED else ""
+    order = {name: i for i, name in enumerate(TASKS)}
+    keys = {(r["task"], r["online_steps"], r["algorithm"]) for r in results}
+    for task, steps, algorithm in sorted(keys, key=lambda k: (order[k[0]], k[1], ["vadt", "iql", "sac"].index(k[2]))):
+        group = [r for r in results if (r["task"], r["online_steps"], r["algorithm"]) == (task, steps, algorithm)]
+        rows = sorted(group, key=lambda r: r["seed"])
+        key = "_normalized" if task in NORMALIZED else ""  # MuJoCo rows in normalized score, the others in return
         offline, online = [r[f"offline{key}"] for r in rows], [r[f"online{key}"] for r in rows]
         gains = [b - a if a is not None else None for a, b in zip(offline, online, strict=True)]
-        offline, online = cell(offline), cell(online)
-        lines.append(f"| {task} | {algorithm} | {offline} | {online} | {cell(gains)} | {len(rows)} |")
+        lines.append(f"| {task} | {steps:,} | {algorithm} | {cell(offline)} | {cell(online)} | {cell(gains)} | "
+                     f"{len(rows)} |")  # fmt: skip
     return "\n".join(lines)
 
 
@@ -143,7 +149,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmark_results/online"))
     parser.add_argument("--critic-dir", type=Path, default=None, help="critic cache (default: OUT/critics)")
     parser.add_argument("--smoke", action="store_true", help="tiny budgets: checks that it runs")
+    parser.add_argument("--table", nargs="+", type=Path, default=None, metavar="RESULTS_JSON",
+                        help="print the table of these results.json files and stop (RESULTS.md's table)")  # fmt: skip
     args = parser.parse_args(argv)
+    if args.table:
+        print(table([r for path in args.table for r in json.loads(path.read_text())]))
+        return
     if args.smoke:
         args.online_steps, args.eval_episodes = 200, 2
     args.critic_dir = args.critic_dir or args.out / "critics"
@@ -162,7 +173,7 @@ def main(argv: list[str] | None = None) -> None:
                                 "online_steps": args.online_steps, **run})  # fmt: skip
                 print(json.dumps(results[-1]), flush=True)
                 path.write_text(json.dumps(results, indent=2))
-    print(table([r for r in results if r["online_steps"] == args.online_steps], args.online_steps))
+    print(table(results))
 
 
 if __name__ == "__main__":

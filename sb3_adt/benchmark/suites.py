@@ -89,9 +89,10 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         kwargs={**_FROM_STARTS, "self_normalize_weights": True},
         description="probe: AWR weights divided by their batch sum (self-normalized)",
     ),
+    # From today's default (drawn ends), not from the screen's starts: it was first run after ends became it.
     "vadt-b256": AlgorithmSpec(
         "sb3_adt.vadt:VADT",
-        kwargs={**_FROM_STARTS, "batch_size": 256, "learning_rate": 4e-4},
+        kwargs={"batch_size": 256, "learning_rate": 4e-4},
         description="probe: batch 256 with the learning rate scaled with it (4e-4)",
     ),
     "vadt-markov": AlgorithmSpec(
@@ -114,6 +115,18 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         "sb3_adt.iql:IQL", uses_transformer=False, description="IQL: the embedded critic and an AWR MLP actor"
     ),
     "gadt": AlgorithmSpec("sb3_adt.gadt:GADT", description="G-ADT: subgoal prompt (goal datasets)"),
+    # G-ADT's probes of the AWR screen: one change each from its default (drawn starts, clock, context actions).
+    "gadt-notime": AlgorithmSpec(
+        "sb3_adt.gadt:GADT", policy_kwargs={"timestep_embedding": False}, description="probe: no timestep embedding"
+    ),
+    "gadt-ends": AlgorithmSpec(
+        "sb3_adt.gadt:GADT", kwargs={"segment_anchor": "end"}, description="probe: segment ends drawn uniformly"
+    ),
+    "gadt-noactions": AlgorithmSpec(
+        "sb3_adt.gadt:GADT",
+        policy_kwargs={"context_actions": False},
+        description="probe: no past actions in the context (context_actions=False)",
+    ),
     "hiql": AlgorithmSpec(
         "sb3_adt.hiql:HIQL", uses_transformer=False, description="HIQL: goal value, high and low MLP policies"
     ),
@@ -388,6 +401,16 @@ SUITES: dict[str, Suite] = {
         "screen began (segment starts drawn, vadt-start; screened on seed 0, the baseline is the cpu suite's own "
         "vadt-start runs): what makes the AWR transformer slow at a small budget",
     ),
+    "awr-goal": replace(
+        _CPU,
+        datasets={
+            f"pointmaze-{maze}": _cpu_pointmaze(maze, length) for maze, length in (("medium", 600), ("large", 800))
+        },
+        algorithms=("gadt-notime", "gadt-ends", "gadt-noactions"),
+        seeds=1,
+        description="the AWR screen's questions for G-ADT at the cpu suite's budget and HIQL critics (the baseline is "
+        "the cpu suite's own gadt runs): the clock, segment ends and the context's past actions",
+    ),
     "awr-markov": replace(
         _CPU,
         datasets={"hopper-medium-expert": _cpu_mujoco("hopper", "medium-expert")},
@@ -427,8 +450,8 @@ def algorithm_names() -> list[str]:
 
 
 def algorithm_applies(algorithm: str, dataset: DatasetSpec) -> bool:
-    """Goal algorithms (G-ADT, HIQL) run on goal datasets only; the others on every dataset."""
-    return dataset.goal or algorithm not in GOAL_ALGORITHMS
+    """Goal algorithms (G-ADT, HIQL and their probes) run on goal datasets only; the others on every dataset."""
+    return dataset.goal or algorithm.split("-")[0] not in GOAL_ALGORITHMS
 
 
 def import_object(path: str) -> Callable[..., Any]:

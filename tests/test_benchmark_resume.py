@@ -11,7 +11,7 @@ import torch as th
 from sb3_adt.benchmark.diagnostics import critic_diagnostics, discounted_returns
 from sb3_adt.benchmark.report import markdown_table
 from sb3_adt.benchmark.runner import load_results, run_benchmark, run_dir
-from sb3_adt.benchmark.suites import SUITES
+from sb3_adt.benchmark.suites import SUITES, algorithm_applies
 from sb3_adt.benchmark.training import RunResult, _take_lock, critic_key
 
 
@@ -272,3 +272,24 @@ def test_the_probes_suite_is_the_cpu_budget_with_a_longer_critic_and_its_probes_
     notime = build_kwargs(probes, "vadt-notime", dataset, 0)
     assert notime == {**start, "policy_kwargs": {**base["policy_kwargs"], "timestep_embedding": False}}
     assert build_kwargs(cpu, "dt-ends", dataset, 0) == {**build_kwargs(cpu, "dt", dataset, 0), "segment_anchor": "end"}
+
+
+def test_the_goal_probes_change_one_setting_of_gadt_and_run_on_goal_datasets_only():
+    from sb3_adt.benchmark.training import build_kwargs
+
+    goal, cpu = SUITES["awr-goal"], SUITES["cpu"]
+    assert (goal.steps, goal.critic_steps, goal.common, goal.transformer) == (
+        cpu.steps, cpu.critic_steps, cpu.common, cpu.transformer)  # fmt: skip
+    maze = goal.datasets["pointmaze-medium"]
+    assert maze == cpu.datasets["pointmaze-medium"]
+    base = build_kwargs(goal, "gadt", maze, 0)
+    assert build_kwargs(goal, "gadt-ends", maze, 0) == {**base, "segment_anchor": "end"}
+    for probe, setting in (("gadt-notime", "timestep_embedding"), ("gadt-noactions", "context_actions")):
+        assert build_kwargs(goal, probe, maze, 0) == {
+            **base,
+            "policy_kwargs": {**base["policy_kwargs"], setting: False},
+        }
+    # A goal probe on a dataset without goals would fail inside G-ADT's constructor: the grid leaves it out.
+    hopper = cpu.datasets["hopper-medium-replay"]
+    assert not any(algorithm_applies(name, hopper) for name in ("gadt", "gadt-ends", "hiql"))
+    assert algorithm_applies("gadt-ends", maze) and algorithm_applies("vadt-b256", hopper)

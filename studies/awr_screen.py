@@ -1,6 +1,6 @@
 """
 The AWR screen: one change at a time from V-ADT's defaults at the ``cpu`` suite's budget, against the suite's own
-V-ADT, DT and IQL runs on the same datasets and critics.
+V-ADT, DT and IQL runs (G-ADT and HIQL on the mazes) on the same datasets and critics.
 
     python -m sb3_adt.benchmark --suite awr --out benchmark_results/awr --minari-root benchmark_results/minari \\
         --datasets hopper-medium-replay --algos vadt-notime vadt-ends
@@ -64,7 +64,7 @@ def main() -> None:
         print(f"\n### {dataset}\n")
         print("| algorithm | seed | final | over the evaluations (1k / 2k / 3k) | ESS | clipped |")
         print("|---|---|---|---|---|---|")
-        for line in rows(pathlib.Path(args.cpu), dataset, ["vadt-start", "vadt", "dt", "iql"], "cpu: "):
+        for line in rows(pathlib.Path(args.cpu), dataset, ["vadt-start", "vadt", "dt", "iql", "gadt", "hiql"], "cpu: "):
             print(line)
         for line in rows(awr, dataset, None, ""):
             print(line)

@@ -406,10 +406,12 @@ SUITES: dict[str, Suite] = {
         datasets={
             f"pointmaze-{maze}": _cpu_pointmaze(maze, length) for maze, length in (("medium", 600), ("large", 800))
         },
-        algorithms=("gadt-notime", "gadt-ends", "gadt-noactions"),
-        seeds=1,
-        description="the AWR screen's questions for G-ADT at the cpu suite's budget and HIQL critics (the baseline is "
-        "the cpu suite's own gadt runs): the clock, segment ends and the context's past actions",
+        # G-ADT and HIQL again: HIQL's critic trained on another kind of CPU is not the same to the bit (the IQL
+        # critics of the MuJoCo rows are), so the probes' baselines stand on the critic the probes train on.
+        algorithms=("gadt", "hiql", "gadt-notime", "gadt-ends", "gadt-noactions"),
+        seeds=3,
+        description="the AWR screen's questions for G-ADT at the cpu suite's budget, beside G-ADT and HIQL on the "
+        "same HIQL critics: the clock, segment ends and the context's past actions",
     ),
     "awr-markov": replace(
         _CPU,

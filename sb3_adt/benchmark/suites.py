@@ -406,8 +406,9 @@ SUITES: dict[str, Suite] = {
         datasets={
             f"pointmaze-{maze}": _cpu_pointmaze(maze, length) for maze, length in (("medium", 600), ("large", 800))
         },
-        # G-ADT and HIQL again: HIQL's critic trained on another kind of CPU is not the same to the bit (the IQL
-        # critics of the MuJoCo rows are), so the probes' baselines stand on the critic the probes train on.
+        # G-ADT and HIQL again: a HIQL critic trained now is not the cpu suite's to the bit (its runs are older than
+        # several changes and were made on another kind of CPU; the MuJoCo rows' IQL critics are the same), so the
+        # probes' baselines stand on the critics the probes train on.
         algorithms=("gadt", "hiql", "gadt-notime", "gadt-ends", "gadt-noactions"),
         seeds=3,
         description="the AWR screen's questions for G-ADT at the cpu suite's budget, beside G-ADT and HIQL on the "

@@ -39,8 +39,11 @@ def rows(folder: pathlib.Path, dataset: str, algorithms: list[str] | None, tag: 
             continue
         final = float(np.mean(normalized(result["dataset_id"], result["final_returns"])))
         curve = normalized(result["dataset_id"], result["mean_returns"])
-        weights = (result.get("diagnostics") or {}).get("weights") or {}
-        ess = f"{weights['ess']:.3f}" if "ess" in weights else "-"
+        diagnostics = result.get("diagnostics") or {}
+        weights = diagnostics.get("weights") or {}
+        # G-ADT's runs have no critic diagnostics on the dataset's rows: the ESS of its training weights stands in.
+        ess_value = weights.get("ess", diagnostics.get("train_weights_ess"))
+        ess = f"{ess_value:.3f}" if ess_value is not None else "-"
         clipped = f"{weights['clipped_frac']:.4f}" if "clipped_frac" in weights else "-"
         curve_text = " / ".join(f"{x:.1f}" for x in curve)
         out.append(

@@ -67,7 +67,9 @@ def main() -> None:
         print(f"\n### {dataset}\n")
         print("| algorithm | seed | final | over the evaluations (1k / 2k / 3k) | ESS | clipped |")
         print("|---|---|---|---|---|---|")
-        for line in rows(pathlib.Path(args.cpu), dataset, ["vadt-start", "vadt", "dt", "iql", "gadt", "hiql"], "cpu: "):
+        for line in rows(
+            pathlib.Path(args.cpu), dataset, ["vadt-start", "vadt", "dt", "iql", "gadt-start", "gadt", "hiql"], "cpu: "
+        ):
             print(line)
         for line in rows(awr, dataset, None, ""):
             print(line)

@@ -282,13 +282,14 @@ def test_the_goal_probes_change_one_setting_of_gadt_and_run_on_goal_datasets_onl
         cpu.steps, cpu.critic_steps, cpu.common, cpu.transformer)  # fmt: skip
     maze = goal.datasets["pointmaze-medium"]
     assert maze == cpu.datasets["pointmaze-medium"]
+    # One change each from G-ADT's defaults of when the screen ran, drawn starts (gadt-start; ends are the default).
     base = build_kwargs(goal, "gadt", maze, 0)
-    assert build_kwargs(goal, "gadt-ends", maze, 0) == {**base, "segment_anchor": "end"}
+    start = build_kwargs(goal, "gadt-start", maze, 0)
+    assert start == {**base, "segment_anchor": "start"}
+    assert build_kwargs(goal, "gadt-ends", maze, 0) == {**start, "segment_anchor": "end"}
     for probe, setting in (("gadt-notime", "timestep_embedding"), ("gadt-noactions", "context_actions")):
-        assert build_kwargs(goal, probe, maze, 0) == {
-            **base,
-            "policy_kwargs": {**base["policy_kwargs"], setting: False},
-        }
+        policy_kwargs = {**base["policy_kwargs"], setting: False}
+        assert build_kwargs(goal, probe, maze, 0) == {**start, "policy_kwargs": policy_kwargs}
     # A goal probe on a dataset without goals would fail inside G-ADT's constructor: the grid leaves it out.
     hopper = cpu.datasets["hopper-medium-replay"]
     assert not any(algorithm_applies(name, hopper) for name in ("gadt", "gadt-ends", "hiql"))

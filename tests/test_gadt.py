@@ -408,3 +408,10 @@ def test_save_load_identical_actions(small_gadt, tmp_path):
         np.testing.assert_array_equal(a1, a2)
         obs, _, dones, _ = venv.step(a1)
         starts = dones
+
+
+def test_segment_ends_are_the_default_and_starts_stay_reachable(small_gadt, play_data):
+    # Drawn segment ends became G-ADT's default (measured in RESULTS.md); starts, the paper's sampling, remain.
+    assert small_gadt.segment_anchor == "end" and small_gadt._segment_sampler.anchor == "end"
+    starts = GADT(dataset=play_data, critic_steps=2, segment_anchor="start", **SMALL).learn(1, log_interval=None)
+    assert starts._segment_sampler.anchor == "start"

@@ -373,10 +373,14 @@ def test_zips_of_0_1_0_load_with_their_layout_and_act_exactly_as_before(algorith
         np.testing.assert_allclose(np.array(actions), np.array(record[algorithm.__name__]), rtol=0, atol=1e-6)
 
 
-def test_a_zip_saved_before_a_default_changed_trains_on_as_it_was_trained(pendulum_dataset, tmp_path):
-    # V-ADT's segment_anchor became "end"; a zip written before the argument existed was trained on drawn starts.
+@pytest.mark.parametrize("algorithm", [VADT, GADT], ids=lambda cls: cls.__name__)
+def test_a_zip_saved_before_a_default_changed_trains_on_as_it_was_trained(
+    algorithm, pendulum_dataset, umaze_dataset, tmp_path
+):
+    # segment_anchor became "end" (V-ADT, then G-ADT); a zip written before that was trained on drawn starts.
+    dataset, settings = {VADT: (DATASET, SMALL), GADT: (umaze_dataset, GADT_SMALL)}[algorithm]
     path = tmp_path / "new.zip"
-    VADT("TransformerPolicy", DATASET, **SMALL).learn(2).save(path)
+    algorithm("TransformerPolicy", dataset, **settings).learn(2).save(path)
     old = tmp_path / "before.zip"
     with zipfile.ZipFile(path) as source, zipfile.ZipFile(old, "w") as target:
         for item in source.infolist():
@@ -386,9 +390,9 @@ def test_a_zip_saved_before_a_default_changed_trains_on_as_it_was_trained(pendul
                 del data["segment_anchor"]
                 payload = json.dumps(data).encode()
             target.writestr(item, payload)
-    assert VADT.load(path, dataset=DATASET).segment_anchor == "end"
-    loaded = VADT.load(old, dataset=DATASET)
+    assert algorithm.load(path, dataset=dataset).segment_anchor == "end"
+    loaded = algorithm.load(old, dataset=dataset)
     assert loaded.segment_anchor == "start"
     loaded.learn(1, reset_num_timesteps=False)
     assert loaded._segment_sampler.anchor == "start"
-    assert VADT.load(old, segment_anchor="end").segment_anchor == "end"  # a keyword of load still wins
+    assert algorithm.load(old, segment_anchor="end").segment_anchor == "end"  # a keyword of load still wins

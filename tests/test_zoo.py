@@ -57,6 +57,7 @@ def test_paper_values_in_configs():
     gadt = yaml.safe_load((ZOO_CONFIGS / "gadt.yml").read_text())
     assert gadt["AntMaze_UMaze-v5"]["context_len"] == 10 and gadt["AntMaze_UMaze-v5"]["way_steps"] == 30
     assert gadt["FrankaKitchen-v1"]["way_steps"] == 20 and gadt["AntMaze_UMaze-v5"]["n_timesteps"] == 100_000
+    assert {gadt[k]["segment_anchor"] for k in gadt} == {"start"}  # the paper's; GADT's default draws ends
 
 
 def _zoo(args, cwd, minari_root):

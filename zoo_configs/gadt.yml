@@ -15,6 +15,7 @@ AntMaze_UMaze-v5: &antmaze
   beta: 1.0
   warmup_steps: 10000
   max_grad_norm: 0.25
+  segment_anchor: start  # the paper's sampling (GADT's default draws segment ends)
   gamma: 0.99
   critic_polyak: 0.005
   policy_kwargs:

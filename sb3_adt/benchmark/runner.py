@@ -296,7 +296,7 @@ def _check_same_data(results: Any, fingerprints: dict[str, str], out: Path) -> N
 
 
 # Within a dataset: the critics' owners first, the critics' other users last, so that those find the critic trained.
-_FIRST, _LAST = ("vadt", "vadt-start", "gadt"), ("iql", "hiql")
+_FIRST, _LAST = ("vadt", "vadt-start", "gadt", "gadt-start"), ("iql", "hiql")
 
 
 def _schedule_order(algorithm: str) -> int:

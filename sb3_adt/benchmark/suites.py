@@ -115,15 +115,25 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         "sb3_adt.iql:IQL", uses_transformer=False, description="IQL: the embedded critic and an AWR MLP actor"
     ),
     "gadt": AlgorithmSpec("sb3_adt.gadt:GADT", description="G-ADT: subgoal prompt (goal datasets)"),
-    # G-ADT's probes of the AWR screen: one change each from its default (drawn starts, clock, context actions).
+    # G-ADT's probes of the AWR screen: one change each from its defaults of when the screen ran (drawn starts,
+    # now gadt-start); drawn ends became the default after it (gadt-ends is that default spelled out).
+    "gadt-start": AlgorithmSpec(
+        "sb3_adt.gadt:GADT",
+        kwargs={"segment_anchor": "start"},
+        description="G-ADT with segment starts drawn uniformly (its default in sb3_adt 0.2.0)",
+    ),
     "gadt-notime": AlgorithmSpec(
-        "sb3_adt.gadt:GADT", policy_kwargs={"timestep_embedding": False}, description="probe: no timestep embedding"
+        "sb3_adt.gadt:GADT",
+        kwargs=_FROM_STARTS,
+        policy_kwargs={"timestep_embedding": False},
+        description="probe: no timestep embedding",
     ),
     "gadt-ends": AlgorithmSpec(
         "sb3_adt.gadt:GADT", kwargs={"segment_anchor": "end"}, description="probe: segment ends drawn uniformly"
     ),
     "gadt-noactions": AlgorithmSpec(
         "sb3_adt.gadt:GADT",
+        kwargs=_FROM_STARTS,
         policy_kwargs={"context_actions": False},
         description="probe: no past actions in the context (context_actions=False)",
     ),
@@ -322,8 +332,8 @@ _CPU = Suite(
         "pointmaze-large": _cpu_pointmaze("large", 800),
         "stitch": _stitch("bench/stitch-v0", 200),
     },
-    # vadt-start: the V-ADT rows of before segment ends became the default, kept beside the new ones.
-    algorithms=_CORE + ("vadt-start",) + GOAL_ALGORITHMS + PEER_ALGORITHMS,
+    # vadt-start, gadt-start: the rows of before segment ends became the default, kept beside the new ones.
+    algorithms=_CORE + ("vadt-start",) + GOAL_ALGORITHMS + ("gadt-start",) + PEER_ALGORITHMS,
     steps=3000,
     critic_steps=20_000,
     eval_freq=1000,
@@ -409,7 +419,7 @@ SUITES: dict[str, Suite] = {
         # G-ADT and HIQL again: a HIQL critic trained now is not the cpu suite's to the bit (its runs are older than
         # several changes and were made on another kind of CPU; the MuJoCo rows' IQL critics are the same), so the
         # probes' baselines stand on the critics the probes train on.
-        algorithms=("gadt", "hiql", "gadt-notime", "gadt-ends", "gadt-noactions"),
+        algorithms=("gadt-start", "hiql", "gadt-notime", "gadt-ends", "gadt-noactions"),
         seeds=3,
         description="the AWR screen's questions for G-ADT at the cpu suite's budget, beside G-ADT and HIQL on the "
         "same HIQL critics: the clock, segment ends and the context's past actions",

@@ -101,7 +101,12 @@ class GADT(OfflineAlgorithm):
     :param critic_batch_size: critic minibatch size (HIQL's 1024)
     :param reward_scale: not used (the value's reward comes from reaching the relabeled goal)
     :param reward_shift: not used (see ``reward_scale``)
-    :param segment_anchor: ``"start"`` or ``"end"``: whether the step drawn uniformly starts or ends a segment
+    :param segment_anchor: ``"end"`` (the default) or ``"start"`` (the paper's, DT's and the authors' code's
+        sampling, its default in sb3_adt 0.2.0): whether the step drawn uniformly ends or starts a training
+        segment. Drawn ends train an episode's first ``context_len - 1`` steps, where every evaluation begins, as
+        often as its middle. Measured at a CPU budget on the PointMaze recipes (each seed's critic shared): ends
+        score above starts on every seed of the medium maze and level on the large one (RESULTS.md, "Why the AWR
+        transformers learn slower than DT at the same budget")
     :param download: download a dataset id that is not present locally
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy on creation
@@ -118,6 +123,8 @@ class GADT(OfflineAlgorithm):
         "MultiInputPolicy": GADTPolicy,
     }
     policy: GADTPolicy
+    # Zips saved before drawn ends became the default were trained on drawn segment starts.
+    _former_defaults: ClassVar[dict[str, Any]] = {"segment_anchor": "start"}
     online_refusal: ClassVar[str | None] = (
         "its critic and its subgoals are trained by hindsight goal relabeling over whole episodes of the dataset "
         "(GoalSampler), with the reward success - 1 of the relabeled goal rather than the env's reward; online "
@@ -161,7 +168,7 @@ class GADT(OfflineAlgorithm):
         critic_batch_size: int = 1024,
         reward_scale: float = 1.0,
         reward_shift: float = 0.0,
-        segment_anchor: Literal["start", "end"] = "start",
+        segment_anchor: Literal["start", "end"] = "end",
         download: bool = False,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,

@@ -105,8 +105,8 @@ class GADT(OfflineAlgorithm):
         sampling, its default in sb3_adt 0.2.0): whether the step drawn uniformly ends or starts a training
         segment. Drawn ends train an episode's first ``context_len - 1`` steps, where every evaluation begins, as
         often as its middle. Measured at a CPU budget on the PointMaze recipes (each seed's critic shared): ends
-        score above starts on every seed of the medium maze and at or above them on the large one (RESULTS.md, "Why the AWR
-        transformers learn slower than DT at the same budget")
+        score above starts on every seed of the medium maze and at or above them on the large one (RESULTS.md,
+        "Why the AWR transformers learn slower than DT at the same budget")
     :param download: download a dataset id that is not present locally
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy on creation

@@ -95,6 +95,19 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         kwargs={"batch_size": 256, "learning_rate": 4e-4},
         description="probe: batch 256 with the learning rate scaled with it (4e-4)",
     ),
+    # The same-compute half of vadt-b256: its learning rate at today's batch of 64 (also from drawn ends).
+    "vadt-lr4e-4": AlgorithmSpec(
+        "sb3_adt.vadt:VADT",
+        kwargs={"learning_rate": 4e-4},
+        description="probe: 4x the learning rate (4e-4) at the batch of 64",
+    ),
+    # Every step's gradient norm is above max_grad_norm (self-normalized weights trained the same network), so the
+    # clipping, not the weights, sets each step's size (from drawn ends).
+    "vadt-noclip": AlgorithmSpec(
+        "sb3_adt.vadt:VADT",
+        kwargs={"max_grad_norm": float("inf")},
+        description="probe: no gradient clipping (max_grad_norm=inf)",
+    ),
     "vadt-markov": AlgorithmSpec(
         "sb3_adt.vadt:VADT",
         kwargs={"context_len": 1, "batch_size": 256, "learning_rate": 3e-4, "max_grad_norm": float("inf")},
@@ -405,6 +418,8 @@ SUITES: dict[str, Suite] = {
             "vadt-selfnorm",
             "vadt-qprompt",
             "vadt-b256",
+            "vadt-lr4e-4",
+            "vadt-noclip",
         ),
         seeds=1,
         description="the cpu suite's budget and critics, one change at a time from V-ADT's defaults of when the "

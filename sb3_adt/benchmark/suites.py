@@ -150,6 +150,13 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         policy_kwargs={"context_actions": False},
         description="probe: no past actions in the context (context_actions=False)",
     ),
+    # From today's default (drawn ends): the past actions' probe again, after it gained on the large maze's seeds 1-2.
+    "gadt-noactions-ends": AlgorithmSpec(
+        "sb3_adt.gadt:GADT",
+        kwargs={"segment_anchor": "end"},
+        policy_kwargs={"context_actions": False},
+        description="probe: no past actions in the context and segment ends drawn uniformly",
+    ),
     "hiql": AlgorithmSpec(
         "sb3_adt.hiql:HIQL", uses_transformer=False, description="HIQL: goal value, high and low MLP policies"
     ),
@@ -434,7 +441,7 @@ SUITES: dict[str, Suite] = {
         # G-ADT and HIQL again: a HIQL critic trained now is not the cpu suite's to the bit (its runs are older than
         # several changes and were made on another kind of CPU; the MuJoCo rows' IQL critics are the same), so the
         # probes' baselines stand on the critics the probes train on.
-        algorithms=("gadt-start", "hiql", "gadt-notime", "gadt-ends", "gadt-noactions"),
+        algorithms=("gadt-start", "hiql", "gadt-notime", "gadt-ends", "gadt-noactions", "gadt-noactions-ends"),
         seeds=3,
         description="the AWR screen's questions for G-ADT at the cpu suite's budget, beside G-ADT and HIQL on the "
         "same HIQL critics: the clock, segment ends and the context's past actions",

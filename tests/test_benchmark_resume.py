@@ -282,14 +282,20 @@ def test_the_goal_probes_change_one_setting_of_gadt_and_run_on_goal_datasets_onl
         cpu.steps, cpu.critic_steps, cpu.common, cpu.transformer)  # fmt: skip
     maze = goal.datasets["pointmaze-medium"]
     assert maze == cpu.datasets["pointmaze-medium"]
-    # One change each from G-ADT's defaults of when the screen ran, drawn starts (gadt-start; ends are the default).
+    # One change each from G-ADT's defaults of when the screen ran, drawn starts with the past actions (gadt-start;
+    # ends without past actions are today's default).
     base = build_kwargs(goal, "gadt", maze, 0)
     start = build_kwargs(goal, "gadt-start", maze, 0)
-    assert start == {**base, "segment_anchor": "start"}
+    assert start == {**base, "segment_anchor": "start", "context_actions": True}
     assert build_kwargs(goal, "gadt-ends", maze, 0) == {**start, "segment_anchor": "end"}
     for probe, setting in (("gadt-notime", "timestep_embedding"), ("gadt-noactions", "context_actions")):
         policy_kwargs = {**base["policy_kwargs"], setting: False}
         assert build_kwargs(goal, probe, maze, 0) == {**start, "policy_kwargs": policy_kwargs}
+    # The probe that became the default is the default spelled out (context_actions=False, drawn ends).
+    spelled = build_kwargs(goal, "gadt-noactions-ends", maze, 0)
+    without_actions = {**base["policy_kwargs"], "context_actions": False}
+    assert spelled == {**base, "segment_anchor": "end", "policy_kwargs": without_actions}
+    assert "context_actions" not in base and "segment_anchor" not in base
     # A goal probe on a dataset without goals would fail inside G-ADT's constructor: the grid leaves it out.
     hopper = cpu.datasets["hopper-medium-replay"]
     assert not any(algorithm_applies(name, hopper) for name in ("gadt", "gadt-ends", "hiql"))

@@ -415,3 +415,15 @@ def test_segment_ends_are_the_default_and_starts_stay_reachable(small_gadt, play
     assert small_gadt.segment_anchor == "end" and small_gadt._segment_sampler.anchor == "end"
     starts = GADT(dataset=play_data, critic_steps=2, segment_anchor="start", **SMALL).learn(1, log_interval=None)
     assert starts._segment_sampler.anchor == "start"
+
+
+def test_the_context_drops_past_actions_by_default_and_keeps_them_on_request(small_gadt, play_data):
+    # Without past actions G-ADT scored higher on the large maze (RESULTS.md); the paper's tokens remain.
+    transformer = small_gadt.policy.transformer
+    assert small_gadt.context_actions is False and transformer.context_actions is False
+    with_actions = GADT(dataset=play_data, critic_steps=2, context_actions=True, **SMALL)
+    assert with_actions.policy.transformer.context_actions is True
+    # policy_kwargs, SB3's place for the network's settings, overrides the argument.
+    settings = {**SMALL, "policy_kwargs": {**SMALL["policy_kwargs"], "context_actions": True}}
+    override = GADT(dataset=play_data, critic_steps=2, **settings)
+    assert override.policy.transformer.context_actions is True

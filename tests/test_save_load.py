@@ -396,3 +396,25 @@ def test_a_zip_saved_before_a_default_changed_trains_on_as_it_was_trained(
     loaded.learn(1, reset_num_timesteps=False)
     assert loaded._segment_sampler.anchor == "start"
     assert algorithm.load(old, segment_anchor="end").segment_anchor == "end"  # a keyword of load still wins
+
+
+def test_a_gadt_zip_saved_before_context_without_actions_acts_with_its_past_actions(umaze_dataset, tmp_path):
+    # context_actions became False for G-ADT; a zip written before that was trained, and must act, on its past
+    # actions, so the policy it rebuilds has to see them (the same weights load either way).
+    model = GADT("TransformerPolicy", umaze_dataset, **GADT_SMALL).learn(2)
+    assert model.context_actions is False and model.policy.transformer.context_actions is False
+    path = tmp_path / "new.zip"
+    model.save(path)
+    old = tmp_path / "before.zip"
+    with zipfile.ZipFile(path) as source, zipfile.ZipFile(old, "w") as target:
+        for item in source.infolist():
+            payload = source.read(item)
+            if item.filename == "data":
+                data = json.loads(payload)
+                del data["context_actions"]
+                payload = json.dumps(data).encode()
+            target.writestr(item, payload)
+    assert GADT.load(path).policy.transformer.context_actions is False
+    loaded = GADT.load(old)
+    assert loaded.context_actions is True and loaded.policy.transformer.context_actions is True
+    assert GADT.load(old, context_actions=False).policy.transformer.context_actions is False

@@ -58,6 +58,7 @@ def test_paper_values_in_configs():
     assert gadt["AntMaze_UMaze-v5"]["context_len"] == 10 and gadt["AntMaze_UMaze-v5"]["way_steps"] == 30
     assert gadt["FrankaKitchen-v1"]["way_steps"] == 20 and gadt["AntMaze_UMaze-v5"]["n_timesteps"] == 100_000
     assert {gadt[k]["segment_anchor"] for k in gadt} == {"start"}  # the paper's; GADT's default draws ends
+    assert {gadt[k]["context_actions"] for k in gadt} == {True}  # the paper's; GADT's default leaves them out
 
 
 def _zoo(args, cwd, minari_root):

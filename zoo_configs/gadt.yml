@@ -16,6 +16,7 @@ AntMaze_UMaze-v5: &antmaze
   warmup_steps: 10000
   max_grad_norm: 0.25
   segment_anchor: start  # the paper's sampling (GADT's default draws segment ends)
+  context_actions: true  # the paper's tokens: past actions in the context (GADT's default leaves them out)
   gamma: 0.99
   critic_polyak: 0.005
   policy_kwargs:

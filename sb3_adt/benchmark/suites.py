@@ -42,6 +42,8 @@ class AlgorithmSpec:
 #: The AWR screen's probes are one change each from V-ADT's defaults of when the screen began, segment starts drawn
 #: (``vadt-start``), so that their kept runs keep their meaning.
 _FROM_STARTS: dict[str, Any] = {"segment_anchor": "start"}
+#: G-ADT's defaults of when its screen ran: drawn starts and the past actions in the context.
+_GADT_SCREEN: dict[str, Any] = {"segment_anchor": "start", "context_actions": True}
 
 #: The algorithms by name: V-ADT, its three ablations of section 5.2, the baselines, then G-ADT and HIQL.
 ALGORITHMS: dict[str, AlgorithmSpec] = {
@@ -128,29 +130,33 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         "sb3_adt.iql:IQL", uses_transformer=False, description="IQL: the embedded critic and an AWR MLP actor"
     ),
     "gadt": AlgorithmSpec("sb3_adt.gadt:GADT", description="G-ADT: subgoal prompt (goal datasets)"),
-    # G-ADT's probes of the AWR screen: one change each from its defaults of when the screen ran (drawn starts,
-    # now gadt-start); drawn ends became the default after it (gadt-ends is that default spelled out).
+    # G-ADT's probes of the AWR screen: one change each from its defaults of when the screen ran (drawn starts and
+    # the past actions in the context, now gadt-start); drawn ends, then the context without past actions, became
+    # the defaults after it (gadt-ends and gadt-noactions-ends are those steps spelled out).
     "gadt-start": AlgorithmSpec(
         "sb3_adt.gadt:GADT",
-        kwargs={"segment_anchor": "start"},
-        description="G-ADT with segment starts drawn uniformly (its default in sb3_adt 0.2.0)",
+        kwargs=_GADT_SCREEN,
+        description="G-ADT with segment starts drawn uniformly and the past actions in the context (its default "
+        "in sb3_adt 0.2.0)",
     ),
     "gadt-notime": AlgorithmSpec(
         "sb3_adt.gadt:GADT",
-        kwargs=_FROM_STARTS,
+        kwargs=_GADT_SCREEN,
         policy_kwargs={"timestep_embedding": False},
         description="probe: no timestep embedding",
     ),
     "gadt-ends": AlgorithmSpec(
-        "sb3_adt.gadt:GADT", kwargs={"segment_anchor": "end"}, description="probe: segment ends drawn uniformly"
+        "sb3_adt.gadt:GADT",
+        kwargs={**_GADT_SCREEN, "segment_anchor": "end"},
+        description="G-ADT with segment ends drawn uniformly and the past actions in the context",
     ),
     "gadt-noactions": AlgorithmSpec(
         "sb3_adt.gadt:GADT",
-        kwargs=_FROM_STARTS,
+        kwargs=_GADT_SCREEN,
         policy_kwargs={"context_actions": False},
         description="probe: no past actions in the context (context_actions=False)",
     ),
-    # From today's default (drawn ends): the past actions' probe again, after it gained on the large maze's seeds 1-2.
+    # Today's default spelled out (drawn ends, no past actions): run before it became the default.
     "gadt-noactions-ends": AlgorithmSpec(
         "sb3_adt.gadt:GADT",
         kwargs={"segment_anchor": "end"},
@@ -352,8 +358,9 @@ _CPU = Suite(
         "pointmaze-large": _cpu_pointmaze("large", 800),
         "stitch": _stitch("bench/stitch-v0", 200),
     },
-    # vadt-start, gadt-start: the rows of before segment ends became the default, kept beside the new ones.
-    algorithms=_CORE + ("vadt-start",) + GOAL_ALGORITHMS + ("gadt-start",) + PEER_ALGORITHMS,
+    # vadt-start, gadt-start: the rows of before segment ends became the default, kept beside the new ones; gadt-ends:
+    # G-ADT's rows of before its context dropped the past actions.
+    algorithms=_CORE + ("vadt-start",) + GOAL_ALGORITHMS + ("gadt-ends", "gadt-start") + PEER_ALGORITHMS,
     steps=3000,
     critic_steps=20_000,
     eval_freq=1000,

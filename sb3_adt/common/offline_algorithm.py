@@ -355,6 +355,12 @@ class OfflineAlgorithm(OnlineFineTuning, OfflineTrainingLoop):
         if save_util.saved_version(metadata) < (0, 2, 0):
             kwargs.update(cls._legacy_attributes())
         saved = save_util.saved_attribute_names(path)
+        # A zip saved before an argument's default changed trains on (and acts) as it was trained: a zip written
+        # before the argument existed was trained with its former default. Given to SB3's load, the former value is
+        # in place before the policy is built, for the arguments that shape it.
+        for name, former in cls._former_defaults.items():
+            if saved is not None and name not in saved and name not in kwargs:
+                kwargs[name] = former
         try:
             model = super().load(path, env=env, device=device, **kwargs)
         except ValueError as error:
@@ -363,11 +369,6 @@ class OfflineAlgorithm(OnlineFineTuning, OfflineTrainingLoop):
                 raise
             raise explained from None
         model._pending_rng_state = model.__dict__.pop("_rng_state", None)
-        # A zip saved before an argument's default changed trains on as it was trained (a zip written before the
-        # argument existed was trained with its former default).
-        for name, former in cls._former_defaults.items():
-            if saved is not None and name not in saved and name not in kwargs:
-                setattr(model, name, former)
         if dataset is not None:
             model.set_dataset(dataset)
         return model

@@ -62,7 +62,8 @@ class GADT(OfflineAlgorithm):
     :param context_len: K, timesteps per segment (paper: 10 for G-ADT). Measured at a CPU budget on the PointMaze
         recipes (critic 6k steps, transformer 2k, 3 seeds; ``studies/gadt_context.py``), 1 reached HIQL's
         success rate and 10 stayed below it, most of the gap from the past action tokens (on the large maze
-        ``policy_kwargs=dict(context_actions=False)`` recovered it): at small budgets prefer ``context_len=1``
+        leaving them out, now ``context_actions``' default, recovered it): at small budgets prefer
+        ``context_len=1``
     :param way_steps: k, the steps between a state and its subgoal (paper: 30, 20 for kitchen partial / mixed)
     :param beta: inverse temperature of the low-level AWR loss (paper: 1.0 for all G-ADT datasets)
     :param prompt_space: ``"observation"`` (the paper and HIQL: the subgoal is an observation) or ``"goal"`` (an
@@ -107,6 +108,12 @@ class GADT(OfflineAlgorithm):
         often as its middle. Measured at a CPU budget on the PointMaze recipes (each seed's critic shared): ends
         score above starts on every seed of the medium maze and at or above them on the large one (RESULTS.md,
         "Why the AWR transformers learn slower than DT at the same budget")
+    :param context_actions: whether the low-level transformer's action tokens carry the context's past actions.
+        ``False`` (the default) keeps the paper's two tokens per step, the action tokens holding only the timestep;
+        ``True`` is the paper's and the authors' code's, and what zips saved without the argument keep.
+        Measured at a CPU budget on the PointMaze recipes (context 10, drawn ends, each seed's critic shared):
+        without the past actions G-ADT scores above them on every seed of the large maze (RESULTS.md, "G-ADT on
+        the mazes"). ``policy_kwargs=dict(context_actions=...)`` overrides it
     :param download: download a dataset id that is not present locally
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy on creation
@@ -123,8 +130,9 @@ class GADT(OfflineAlgorithm):
         "MultiInputPolicy": GADTPolicy,
     }
     policy: GADTPolicy
-    # Zips saved before drawn ends became the default were trained on drawn segment starts.
-    _former_defaults: ClassVar[dict[str, Any]] = {"segment_anchor": "start"}
+    # Zips saved before drawn ends and context without past actions became the defaults were trained on drawn
+    # segment starts, with the past actions.
+    _former_defaults: ClassVar[dict[str, Any]] = {"segment_anchor": "start", "context_actions": True}
     online_refusal: ClassVar[str | None] = (
         "its critic and its subgoals are trained by hindsight goal relabeling over whole episodes of the dataset "
         "(GoalSampler), with the reward success - 1 of the relabeled goal rather than the env's reward; online "
@@ -169,6 +177,7 @@ class GADT(OfflineAlgorithm):
         reward_scale: float = 1.0,
         reward_shift: float = 0.0,
         segment_anchor: Literal["start", "end"] = "end",
+        context_actions: bool = False,
         download: bool = False,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -210,6 +219,7 @@ class GADT(OfflineAlgorithm):
         self.critic_net_arch = critic_net_arch
         self.high_level_net_arch = high_level_net_arch
         self.high_level_beta = high_level_beta
+        self.context_actions = bool(context_actions)
         super().__init__(
             policy, dataset, env, learning_rate, batch_size, context_len, warmup_steps=warmup_steps,
             max_grad_norm=max_grad_norm, bf16=bf16, compile=compile,
@@ -233,6 +243,7 @@ class GADT(OfflineAlgorithm):
         return {
             **super()._policy_kwargs(),
             "prompt_space": self.prompt_space,
+            "context_actions": self.context_actions,
             "state_keys": STATE_KEYS if self.low_level_goal else ROBOT_KEYS,
             "critic_kwargs": dict(
                 net_arch=self.critic_net_arch, high_level_net_arch=self.high_level_net_arch,

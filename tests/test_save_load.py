@@ -373,6 +373,19 @@ def test_zips_of_0_1_0_load_with_their_layout_and_act_exactly_as_before(algorith
         np.testing.assert_allclose(np.array(actions), np.array(record[algorithm.__name__]), rtol=0, atol=1e-6)
 
 
+def zip_without_attribute(path: pathlib.Path, old: pathlib.Path, name: str) -> pathlib.Path:
+    """A copy of a model zip without one saved attribute, as a zip saved before the attribute existed."""
+    with zipfile.ZipFile(path) as source, zipfile.ZipFile(old, "w") as target:
+        for item in source.infolist():
+            payload = source.read(item)
+            if item.filename == "data":
+                data = json.loads(payload)
+                del data[name]
+                payload = json.dumps(data).encode()
+            target.writestr(item, payload)
+    return old
+
+
 @pytest.mark.parametrize("algorithm", [VADT, GADT], ids=lambda cls: cls.__name__)
 def test_a_zip_saved_before_a_default_changed_trains_on_as_it_was_trained(
     algorithm, pendulum_dataset, umaze_dataset, tmp_path
@@ -381,15 +394,7 @@ def test_a_zip_saved_before_a_default_changed_trains_on_as_it_was_trained(
     dataset, settings = {VADT: (DATASET, SMALL), GADT: (umaze_dataset, GADT_SMALL)}[algorithm]
     path = tmp_path / "new.zip"
     algorithm("TransformerPolicy", dataset, **settings).learn(2).save(path)
-    old = tmp_path / "before.zip"
-    with zipfile.ZipFile(path) as source, zipfile.ZipFile(old, "w") as target:
-        for item in source.infolist():
-            payload = source.read(item)
-            if item.filename == "data":
-                data = json.loads(payload)
-                del data["segment_anchor"]
-                payload = json.dumps(data).encode()
-            target.writestr(item, payload)
+    old = zip_without_attribute(path, tmp_path / "before.zip", "segment_anchor")
     assert algorithm.load(path, dataset=dataset).segment_anchor == "end"
     loaded = algorithm.load(old, dataset=dataset)
     assert loaded.segment_anchor == "start"
@@ -405,15 +410,7 @@ def test_a_gadt_zip_saved_before_context_without_actions_acts_with_its_past_acti
     assert model.context_actions is False and model.policy.transformer.context_actions is False
     path = tmp_path / "new.zip"
     model.save(path)
-    old = tmp_path / "before.zip"
-    with zipfile.ZipFile(path) as source, zipfile.ZipFile(old, "w") as target:
-        for item in source.infolist():
-            payload = source.read(item)
-            if item.filename == "data":
-                data = json.loads(payload)
-                del data["context_actions"]
-                payload = json.dumps(data).encode()
-            target.writestr(item, payload)
+    old = zip_without_attribute(path, tmp_path / "before.zip", "context_actions")
     assert GADT.load(path).policy.transformer.context_actions is False
     loaded = GADT.load(old)
     assert loaded.context_actions is True and loaded.policy.transformer.context_actions is True

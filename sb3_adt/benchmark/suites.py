@@ -45,6 +45,10 @@ _FROM_STARTS: dict[str, Any] = {"segment_anchor": "start"}
 #: G-ADT's defaults of when its screen ran: drawn starts and the past actions in the context.
 _GADT_SCREEN: dict[str, Any] = {"segment_anchor": "start", "context_actions": True}
 
+#: The transformer as a Markov actor with IQL's actor settings, and the policy arguments that make it one.
+_MARKOV: dict[str, Any] = {"context_len": 1, "batch_size": 256, "learning_rate": 3e-4, "max_grad_norm": float("inf")}
+_MARKOV_POLICY: dict[str, Any] = {"timestep_embedding": False, "prompt": "none", "dropout": 0.0}
+
 #: The algorithms by name: V-ADT, its three ablations of section 5.2, the baselines, then G-ADT and HIQL.
 ALGORITHMS: dict[str, AlgorithmSpec] = {
     "vadt": AlgorithmSpec("sb3_adt.vadt:VADT", description="V-ADT: value prompt, AWR loss, [prompt ; state] tokens"),
@@ -112,10 +116,35 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     ),
     "vadt-markov": AlgorithmSpec(
         "sb3_adt.vadt:VADT",
-        kwargs={"context_len": 1, "batch_size": 256, "learning_rate": 3e-4, "max_grad_norm": float("inf")},
-        policy_kwargs={"timestep_embedding": False, "prompt": "none", "dropout": 0.0},
+        kwargs=_MARKOV,
+        policy_kwargs=_MARKOV_POLICY,
         description="probe: the transformer as a Markov actor with IQL's actor settings (context 1, no clock, no "
         "prompt, no dropout, lr 3e-4, no gradient clipping, batch 256)",
+    ),
+    # One part of the Markov transformer each, to find the one that makes it fall back where IQL's MLP holds.
+    "vadt-markov-nonorm": AlgorithmSpec(
+        "sb3_adt.vadt:VADT",
+        kwargs=_MARKOV,
+        policy_kwargs={**_MARKOV_POLICY, "embedding_norm": False},
+        description="probe: the Markov transformer without the embeddings' LayerNorm",
+    ),
+    "vadt-markov-nowd": AlgorithmSpec(
+        "sb3_adt.vadt:VADT",
+        kwargs=_MARKOV,
+        policy_kwargs={**_MARKOV_POLICY, "weight_decay": 0.0},
+        description="probe: the Markov transformer without weight decay (AdamW at 0 is Adam, as IQL's actor)",
+    ),
+    "vadt-markov-lr1e-4": AlgorithmSpec(
+        "sb3_adt.vadt:VADT",
+        kwargs={**_MARKOV, "learning_rate": 1e-4},
+        policy_kwargs=_MARKOV_POLICY,
+        description="probe: the Markov transformer at the transformer's learning rate (1e-4)",
+    ),
+    "vadt-markov-1layer": AlgorithmSpec(
+        "sb3_adt.vadt:VADT",
+        kwargs=_MARKOV,
+        policy_kwargs={**_MARKOV_POLICY, "n_layers": 1},
+        description="probe: the Markov transformer with one block in place of three",
     ),
     "dt": AlgorithmSpec(
         "sb3_adt.dt:DT", uses_critic=False, description="DT: return-to-go prompt, regression loss, no critic"
@@ -456,12 +485,12 @@ SUITES: dict[str, Suite] = {
     "awr-markov": replace(
         _CPU,
         datasets={"hopper-medium-expert": _cpu_mujoco("hopper", "medium-expert")},
-        algorithms=("vadt-markov",),
+        algorithms=tuple(name for name in ALGORITHMS if name.startswith("vadt-markov")),
         steps=20_000,
         eval_freq=5000,
         seeds=1,
         description="the transformer as a Markov actor at the budget of IQL's actor in d3rlpy (20k steps, batch "
-        "256) on the cpu suite's hopper medium-expert critic: does the network itself cost?",
+        "256) on the cpu suite's hopper medium-expert critic: does the network itself cost, and which of its parts?",
     ),
     "paper": Suite(
         datasets={

@@ -146,6 +146,14 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         policy_kwargs={**_MARKOV_POLICY, "n_layers": 1},
         description="probe: the Markov transformer with one block in place of three",
     ),
+    # The Markov transformer's reference: IQL's MLP actor at the same batch, evaluated at the same steps (so on the
+    # same reset states).
+    "iql-b256": AlgorithmSpec(
+        "sb3_adt.iql:IQL",
+        kwargs={"batch_size": 256},
+        uses_transformer=False,
+        description="probe: IQL's actor at the batch of 256 (d3rlpy's)",
+    ),
     "dt": AlgorithmSpec(
         "sb3_adt.dt:DT", uses_critic=False, description="DT: return-to-go prompt, regression loss, no critic"
     ),
@@ -485,7 +493,7 @@ SUITES: dict[str, Suite] = {
     "awr-markov": replace(
         _CPU,
         datasets={"hopper-medium-expert": _cpu_mujoco("hopper", "medium-expert")},
-        algorithms=tuple(name for name in ALGORITHMS if name.startswith("vadt-markov")),
+        algorithms=tuple(name for name in ALGORITHMS if name.startswith("vadt-markov")) + ("iql-b256",),
         steps=20_000,
         eval_freq=5000,
         seeds=1,

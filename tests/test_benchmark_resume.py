@@ -300,3 +300,31 @@ def test_the_goal_probes_change_one_setting_of_gadt_and_run_on_goal_datasets_onl
     hopper = cpu.datasets["hopper-medium-replay"]
     assert not any(algorithm_applies(name, hopper) for name in ("gadt", "gadt-ends", "hiql"))
     assert algorithm_applies("gadt-ends", maze) and algorithm_applies("vadt-b256", hopper)
+
+
+def test_the_markov_probes_change_one_part_of_the_markov_transformer_and_iql_is_evaluated_at_its_steps():
+    from sb3_adt.benchmark.training import build_kwargs
+
+    markov = SUITES["awr-markov"]
+    dataset = markov.datasets["hopper-medium-expert"]
+    assert dataset == SUITES["cpu"].datasets["hopper-medium-expert"]
+    base = build_kwargs(markov, "vadt-markov", dataset, 0)
+    assert (base["context_len"], base["batch_size"], base["learning_rate"]) == (1, 256, 3e-4)
+    policy = base["policy_kwargs"]
+    assert (policy["timestep_embedding"], policy["prompt"], policy["dropout"], policy["n_layers"]) == (
+        False,
+        "none",
+        0.0,
+        3,
+    )
+    for probe, change in (
+        ("vadt-markov-nonorm", {"embedding_norm": False}),
+        ("vadt-markov-nowd", {"weight_decay": 0.0}),
+        ("vadt-markov-1layer", {"n_layers": 1}),
+    ):
+        assert build_kwargs(markov, probe, dataset, 0) == {**base, "policy_kwargs": {**policy, **change}}
+    assert build_kwargs(markov, "vadt-markov-lr1e-4", dataset, 0) == {**base, "learning_rate": 1e-4}
+    # The MLP reference shares the batch, the steps and the evaluations, so each evaluation meets the same resets.
+    iql = build_kwargs(markov, "iql-b256", dataset, 0)
+    assert iql["batch_size"] == 256 and iql == {**build_kwargs(markov, "iql", dataset, 0), "batch_size": 256}
+    assert set(markov.algorithms) >= {"vadt-markov", "vadt-markov-nonorm", "iql-b256"}

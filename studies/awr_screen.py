@@ -7,7 +7,8 @@ V-ADT, DT and IQL runs (G-ADT and HIQL on the mazes) on the same datasets and cr
     python studies/awr_screen.py --minari-root benchmark_results/minari
 
 Prints, per dataset, one row per algorithm and seed: the final normalized score, the score averaged over the run's
-evaluations, and the loss weights' effective sample share and clipped share (the run's diagnostics). The baseline
+evaluations, the share of the final evaluation's episodes at 90 or above, and the loss weights' effective sample
+share and clipped share (the run's diagnostics). The baseline
 rows (``cpu:``) are read from ``benchmark_results/cpu/runs``.
 """
 
@@ -28,6 +29,11 @@ def normalized(dataset_id: str, returns: list[float]) -> np.ndarray:
     return 100.0 * np.asarray(minari.get_normalized_score(dataset, np.asarray(returns, dtype=np.float64)))
 
 
+#: A final-evaluation episode at or above this normalized score counts as at the expert's level: on medium-expert
+#: data a run's mean hides whether its policy is between the halves or at the expert on some resets and falls on others.
+EXPERT = 90.0
+
+
 def rows(folder: pathlib.Path, dataset: str, algorithms: list[str] | None, tag: str) -> list[str]:
     out = []
     for path in sorted(folder.glob(f"*/{dataset}/seed_*/result.json")):
@@ -35,9 +41,10 @@ def rows(folder: pathlib.Path, dataset: str, algorithms: list[str] | None, tag: 
         if algorithms is not None and result["algorithm"] not in algorithms:
             continue
         if result.get("error"):
-            out.append(f"| {tag}{result['algorithm']} | {result['seed']} | failed | | | |")
+            out.append(f"| {tag}{result['algorithm']} | {result['seed']} | failed | | | | |")
             continue
-        final = float(np.mean(normalized(result["dataset_id"], result["final_returns"])))
+        episodes = normalized(result["dataset_id"], result["final_returns"])
+        final = float(np.mean(episodes))
         curve = normalized(result["dataset_id"], result["mean_returns"])
         diagnostics = result.get("diagnostics") or {}
         weights = diagnostics.get("weights") or {}
@@ -48,7 +55,7 @@ def rows(folder: pathlib.Path, dataset: str, algorithms: list[str] | None, tag: 
         curve_text = " / ".join(f"{x:.1f}" for x in curve)
         out.append(
             f"| {tag}{result['algorithm']} | {result['seed']} | {final:.1f} | {float(np.mean(curve)):.1f} "
-            f"({curve_text}) | {ess} | {clipped} |"
+            f"({curve_text}) | {int(np.sum(episodes >= EXPERT))}/{episodes.size} | {ess} | {clipped} |"
         )
     return out
 
@@ -65,8 +72,9 @@ def main() -> None:
     datasets = args.datasets or sorted({p.parent.parent.name for p in awr.glob("*/*/seed_*/result.json")})
     for dataset in datasets:
         print(f"\n### {dataset}\n")
-        print("| algorithm | seed | final | over the evaluations (1k / 2k / 3k) | ESS | clipped |")
-        print("|---|---|---|---|---|---|")
+        header = f"| algorithm | seed | final | over the evaluations (each) | final episodes at {EXPERT:.0f}+ |"
+        print(header + " ESS | clipped |")
+        print("|---|---|---|---|---|---|---|")
         for line in rows(
             pathlib.Path(args.cpu), dataset, ["vadt-start", "vadt", "dt", "iql", "gadt-start", "gadt", "hiql"], "cpu: "
         ):

@@ -321,6 +321,7 @@ def test_the_markov_probes_change_one_part_of_the_markov_transformer_and_iql_is_
         ("vadt-markov-nonorm", {"embedding_norm": False}),
         ("vadt-markov-nowd", {"weight_decay": 0.0}),
         ("vadt-markov-1layer", {"n_layers": 1}),
+        ("vadt-markov-d256", {"d_model": 256}),
     ):
         assert build_kwargs(markov, probe, dataset, 0) == {**base, "policy_kwargs": {**policy, **change}}
     assert build_kwargs(markov, "vadt-markov-lr1e-4", dataset, 0) == {**base, "learning_rate": 1e-4}

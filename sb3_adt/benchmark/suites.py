@@ -146,6 +146,12 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         policy_kwargs={**_MARKOV_POLICY, "n_layers": 1},
         description="probe: the Markov transformer with one block in place of three",
     ),
+    "vadt-markov-d256": AlgorithmSpec(
+        "sb3_adt.vadt:VADT",
+        kwargs=_MARKOV,
+        policy_kwargs={**_MARKOV_POLICY, "d_model": 256},
+        description="probe: the Markov transformer at the width of IQL's MLP (d_model 256)",
+    ),
     # The Markov transformer's reference: IQL's MLP actor at the same batch, evaluated at the same steps (so on the
     # same reset states).
     "iql-b256": AlgorithmSpec(

@@ -45,9 +45,23 @@ _FROM_STARTS: dict[str, Any] = {"segment_anchor": "start"}
 #: G-ADT's defaults of when its screen ran: drawn starts and the past actions in the context.
 _GADT_SCREEN: dict[str, Any] = {"segment_anchor": "start", "context_actions": True}
 
-#: The transformer as a Markov actor with IQL's actor settings, and the policy arguments that make it one.
-_MARKOV: dict[str, Any] = {"context_len": 1, "batch_size": 256, "learning_rate": 3e-4, "max_grad_norm": float("inf")}
-_MARKOV_POLICY: dict[str, Any] = {"timestep_embedding": False, "prompt": "none", "dropout": 0.0}
+
+def _markov_probe(
+    description: str, kwargs: dict[str, Any] | None = None, policy_kwargs: dict[str, Any] | None = None
+) -> AlgorithmSpec:
+    """
+    V-ADT's transformer as a Markov actor with IQL's actor settings (context 1, no clock, no prompt, no dropout,
+    IQL's learning rate, no gradient clipping, batch 256), with ``kwargs`` and ``policy_kwargs`` changed on top.
+    """
+    markov = {"context_len": 1, "batch_size": 256, "learning_rate": 3e-4, "max_grad_norm": float("inf")}
+    markov_policy = {"timestep_embedding": False, "prompt": "none", "dropout": 0.0}
+    return AlgorithmSpec(
+        "sb3_adt.vadt:VADT",
+        kwargs={**markov, **(kwargs or {})},
+        policy_kwargs={**markov_policy, **(policy_kwargs or {})},
+        description=description,
+    )
+
 
 #: The algorithms by name: V-ADT, its three ablations of section 5.2, the baselines, then G-ADT and HIQL.
 ALGORITHMS: dict[str, AlgorithmSpec] = {
@@ -114,43 +128,27 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         kwargs={"max_grad_norm": float("inf")},
         description="probe: no gradient clipping (max_grad_norm=inf)",
     ),
-    "vadt-markov": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs=_MARKOV,
-        policy_kwargs=_MARKOV_POLICY,
-        description="probe: the transformer as a Markov actor with IQL's actor settings (context 1, no clock, no "
-        "prompt, no dropout, lr 3e-4, no gradient clipping, batch 256)",
+    "vadt-markov": _markov_probe(
+        "probe: the transformer as a Markov actor with IQL's actor settings (context 1, no clock, no prompt, no "
+        "dropout, lr 3e-4, no gradient clipping, batch 256)"
     ),
-    # One part of the Markov transformer each, to find the one that makes it fall back where IQL's MLP holds.
-    "vadt-markov-nonorm": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs=_MARKOV,
-        policy_kwargs={**_MARKOV_POLICY, "embedding_norm": False},
-        description="probe: the Markov transformer without the embeddings' LayerNorm",
+    # One part of the Markov transformer each, to find the one that makes it reach the expert less often than IQL's
+    # MLP actor.
+    "vadt-markov-nonorm": _markov_probe(
+        "probe: the Markov transformer without the embeddings' LayerNorm", policy_kwargs={"embedding_norm": False}
     ),
-    "vadt-markov-nowd": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs=_MARKOV,
-        policy_kwargs={**_MARKOV_POLICY, "weight_decay": 0.0},
-        description="probe: the Markov transformer without weight decay (AdamW at 0 is Adam, as IQL's actor)",
+    "vadt-markov-nowd": _markov_probe(
+        "probe: the Markov transformer without weight decay (AdamW at 0 is Adam, as IQL's actor)",
+        policy_kwargs={"weight_decay": 0.0},
     ),
-    "vadt-markov-lr1e-4": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs={**_MARKOV, "learning_rate": 1e-4},
-        policy_kwargs=_MARKOV_POLICY,
-        description="probe: the Markov transformer at the transformer's learning rate (1e-4)",
+    "vadt-markov-lr1e-4": _markov_probe(
+        "probe: the Markov transformer at the transformer's learning rate (1e-4)", kwargs={"learning_rate": 1e-4}
     ),
-    "vadt-markov-1layer": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs=_MARKOV,
-        policy_kwargs={**_MARKOV_POLICY, "n_layers": 1},
-        description="probe: the Markov transformer with one block in place of three",
+    "vadt-markov-1layer": _markov_probe(
+        "probe: the Markov transformer with one block in place of three", policy_kwargs={"n_layers": 1}
     ),
-    "vadt-markov-d256": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs=_MARKOV,
-        policy_kwargs={**_MARKOV_POLICY, "d_model": 256},
-        description="probe: the Markov transformer at the width of IQL's MLP (d_model 256)",
+    "vadt-markov-d256": _markov_probe(
+        "probe: the Markov transformer at the width of IQL's MLP (d_model 256)", policy_kwargs={"d_model": 256}
     ),
     # The Markov transformer's reference: IQL's MLP actor at the same batch, evaluated at the same steps (so on the
     # same reset states).

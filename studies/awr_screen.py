@@ -8,8 +8,8 @@ V-ADT, DT and IQL runs (G-ADT and HIQL on the mazes) on the same datasets and cr
 
 Prints, per dataset, one row per algorithm and seed: the final normalized score, the score averaged over the run's
 evaluations, the share of the final evaluation's episodes at 90 or above, and the loss weights' effective sample
-share and clipped share (the run's diagnostics). The baseline
-rows (``cpu:``) are read from ``benchmark_results/cpu/runs``.
+share and clipped share (the run's diagnostics). The baseline rows (``cpu:``) are read from
+``benchmark_results/cpu/runs``.
 """
 
 from __future__ import annotations

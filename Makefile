@@ -12,7 +12,7 @@ BENCH_ARGS ?=
 # Kitchen's env needs mujoco < 3.12 (the `kitchen` extra): its tests also run in a venv of their own.
 KITCHEN_VENV ?= .venv-kitchen
 
-.PHONY: install demo test test-slow test-kitchen test-peers lint typecheck docs wheel-smoke bench bench-deps clean
+.PHONY: install demo test test-slow test-cluster test-kitchen test-peers lint typecheck docs wheel-smoke bench bench-deps clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,11 @@ test: install
 
 test-slow: install
 	$(PY) -m pytest -n $(PYTEST_WORKERS) -q -m slow
+
+# The benchmark on a real two-node Ray cluster started on this machine (one of the slow tests): a node killed in
+# the middle of a run, the driver killed and run again; about 5 minutes on 2 cores.
+test-cluster: install
+	$(PY) -m pytest -q -m slow tests/test_benchmark_cluster.py
 
 # The goal-env tests with the `kitchen` extra, where FrankaKitchen-v1 steps (they skip it under mujoco >= 3.12).
 test-kitchen: $(KITCHEN_VENV)/.installed

@@ -4,6 +4,7 @@ import sb3_adt.datasets  # noqa: F401  (registers the sb3_adt/Stitch-v0 env with
 from sb3_adt.common.datasets import DatasetNotFoundError, OfflineData
 from sb3_adt.common.offline_algorithm import OfflineAlgorithm
 from sb3_adt.dt import DT
+from sb3_adt.fqe import FQE
 from sb3_adt.gadt import GADT
 from sb3_adt.hiql import HIQL
 from sb3_adt.iql import IQL
@@ -16,6 +17,7 @@ __all__ = [
     "DT",
     "IQL",
     "HIQL",
+    "FQE",
     "OfflineAlgorithm",
     "OfflineData",
     "DatasetNotFoundError",

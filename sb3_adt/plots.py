@@ -292,3 +292,45 @@ def plot_learning_curves(
         fig.suptitle(title)
     fig.tight_layout()
     return _finish(fig, path, dpi)
+
+
+def plot_cpu_curves(
+    results: Sequence[Any], dataset: str, path: str | os.PathLike | None = None, title: str = "", dpi: int = 110
+) -> Any:
+    """
+    Score against CPU-minutes for one dataset of a grid run under a CPU budget (the ``cpu-time`` suite): one line per
+    algorithm at the budget's evaluation points, the mean over seeds with its min-max band.
+
+    :param results: the run results (objects or dicts) of runs with a CPU budget
+    :param dataset: the dataset's name in the suite
+    :param path: write the figure here as a PNG (None: only return it)
+    :param title: the figure's title (default: the dataset's name)
+    :param dpi: resolution of the PNG
+    :return: the figure
+    """
+    from sb3_adt.benchmark.budget import scores_at_points
+
+    plt = _pyplot()
+    runs = [_as_dict(r) for r in results]
+    runs = [r for r in runs if r["dataset"] == dataset and not r.get("error") and r.get("cpu_budget_s")]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    use_norm = bool(runs) and all(r.get("normalized") for r in runs)
+    for algorithm in sorted({r["algorithm"] for r in runs}, key=algorithm_order):
+        mine = [r for r in runs if r["algorithm"] == algorithm]
+        n_points = max(r["eval_points"][-1] for r in mine)
+        minutes = np.asarray([mine[0]["cpu_budget_s"] / 60 * (k + 1) / n_points for k in range(n_points)])
+        if n_points == 4:  # the suite's 1/8, 1/4, 1/2, 1
+            minutes = mine[0]["cpu_budget_s"] / 60 * np.asarray([0.125, 0.25, 0.5, 1.0])
+        curves = [scores_at_points(r["normalized"] if use_norm else r["mean_returns"], r["eval_points"], n_points)
+                  for r in mine]  # fmt: skip
+        values = np.asarray([[np.nan if v is None else v for v in c] for c in curves], dtype=np.float64)
+        mean = np.nanmean(values, 0)
+        (line,) = ax.plot(minutes, mean, marker="o", markersize=3, label=f"{algorithm} ({len(mine)})")
+        ax.fill_between(minutes, np.nanmin(values, 0), np.nanmax(values, 0), color=line.get_color(), alpha=0.2)
+    ax.set_title(title or dataset)
+    ax.set_xlabel("CPU-minutes (the critic's included, the evaluations not)")
+    ax.set_ylabel("normalized score" if use_norm else "return")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _finish(fig, path, dpi)

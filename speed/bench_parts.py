@@ -21,6 +21,8 @@ import torch as th
 from gymnasium import spaces
 from torch import nn
 
+from sb3_adt.common.precision import cpu_model
+
 # ---- the reference Decision Transformer (CORL's design, written for this benchmark) ----------------------------
 
 
@@ -283,15 +285,13 @@ def pointmaze_spaces() -> tuple[spaces.Dict, spaces.Box]:
 
 
 def machine_info(device: th.device) -> dict[str, Any]:
-    cpu, flags = platform.processor() or platform.machine(), set()
+    flags: set[str] = set()
     with contextlib.suppress(OSError):
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-            elif line.startswith("flags"):
+            if line.startswith("flags"):
                 flags = set(line.split(":", 1)[1].split())
     info = {
-        "cpu": cpu,
+        "cpu": cpu_model(),
         "cpu_count": os.cpu_count(),
         "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "bf16_cpu_flags": sorted(flags & {"amx_bf16", "avx512_bf16"}),

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
-import platform
 import re
 import resource
 import subprocess
@@ -29,10 +28,12 @@ import sys
 import tempfile
 import time
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
+from sb3_adt.common.precision import cpu_model
 
-from test_docs import DOCS, SETUP, code_blocks, python_pages  # noqa: E402
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "docs"))
+
+from snippets import DOCS, SETUP, SetupUnavailable, python_code, python_pages  # noqa: E402
 
 PRELUDE = "import torch; torch.set_num_threads(1)\n"
 #: The gradient-step budgets of the pages' examples, as ``--fractions`` scales them.
@@ -52,27 +53,21 @@ def scale_budgets(code: str, fraction: float) -> str:
     return code
 
 
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return platform.processor() or "unknown"
-    fields = dict(line.split(":", 1) for line in out.splitlines() if ":" in line)
-    model = fields.get("Model name", "unknown").strip()
-    return f"{model} (family {fields.get('CPU family', '?').strip()} model {fields.get('Model', '?').strip()})"
-
-
 def time_page(page: pathlib.Path, fraction: float = 1.0) -> tuple[float, float, int]:
     """(CPU seconds, wall seconds, return code) of one page's examples, run in order in a fresh process."""
     name = page.relative_to(DOCS).as_posix()
-    code = "\n".join(body for language, body in code_blocks(page.read_text()) if language == "python")
+    code = python_code(page)
     if fraction != 1.0:
         code = scale_budgets(code, fraction)
     with tempfile.TemporaryDirectory() as tmp:
         cwd = pathlib.Path(tmp) / "cwd"
         cwd.mkdir()
         if name in SETUP:
-            SETUP[name](cwd)
+            try:
+                SETUP[name](cwd)
+            except SetupUnavailable as missing:
+                print(f"{name} skipped: {missing}", file=sys.stderr)
+                return 0.0, 0.0, -1
         env = {**os.environ, "MINARI_DATASETS_PATH": str(pathlib.Path(tmp) / "minari"), "MPLBACKEND": "Agg",
                "OMP_NUM_THREADS": "1"}  # fmt: skip
         before = resource.getrusage(resource.RUSAGE_CHILDREN)

@@ -24,6 +24,7 @@ import os
 import pathlib
 
 import numpy as np
+import probes  # studies/probes.py: run as a script, this folder is on the path
 import torch as th
 
 #: Step ranges of an episode, each read from a segment that starts at an episode's first step (or at step 100).
@@ -60,6 +61,8 @@ def main() -> None:
     from stable_baselines3.common.logger import configure
 
     from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, import_object, load_offline_data
+
+    probes.register()  # the runs of the AWR screen are the studies' probes
 
     data, _, _ = load_offline_data(SUITES["cpu"].datasets[args.dataset])
     print("run, seed: " + ", ".join(f"{r} mse / weighted mse / ess" for r in RANGES))

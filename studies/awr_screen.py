@@ -2,7 +2,7 @@
 The AWR screen: one change at a time from V-ADT's defaults at the ``cpu`` suite's budget, against the suite's own
 V-ADT, DT and IQL runs (G-ADT and HIQL on the mazes) on the same datasets and critics.
 
-    python -m sb3_adt.benchmark --suite awr --out benchmark_results/awr --minari-root benchmark_results/minari \\
+    python studies/probes.py --suite awr --out benchmark_results/awr --minari-root benchmark_results/minari \\
         --datasets hopper-medium-replay --algos vadt-notime vadt-ends
     python studies/awr_screen.py --minari-root benchmark_results/minari
 

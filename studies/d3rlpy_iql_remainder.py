@@ -4,8 +4,9 @@ d3rlpy's IQL in the ``cpu`` grid without its remainder evaluation.
 The kept d3rlpy IQL runs were evaluated at steps 6666, 13332, 19998 and 20000: ``total // n_evaluations`` left a
 2-step chunk, so each run has a fourth evaluation that meets other reset states than the package's runs' last one,
 and the averaged-over-evaluations score counted the last policy twice. (The peer now evaluates at the same
-fractions of its budget as the package's runs, three times.) This recomputes those cells from the kept runs with
-the first three evaluations only, the one at step 19998 as the final policy.
+fractions of its budget as the package's runs, three times.) The kept files were repaired once
+(``studies/repair_remainder_evaluations.py``: the first three evaluations, the one at step 19998 as the final
+policy), the dropped evaluation kept beside them; this gives those cells with it and without it.
 
     python studies/d3rlpy_iql_remainder.py --minari-root benchmark_results/minari
 
@@ -44,11 +45,12 @@ def main() -> None:
                 return np.asarray(returns)  # raw returns, as the table prints them
             return 100.0 * np.asarray(minari.get_normalized_score(dataset, np.asarray(returns, dtype=np.float64)))
 
-        kept = [r for r in runs if r["steps"][:3] == [6666, 13332, 19998]]
-        before_final = [float(norm(r["mean_returns"])[-1]) for r in kept]
-        before_over = [float(np.mean(norm(r["mean_returns"]))) for r in kept]
-        after_final = [float(norm(r["mean_returns"])[2]) for r in kept]
-        after_over = [float(np.mean(norm(r["mean_returns"][:3]))) for r in kept]
+        kept = [r for r in runs if "repaired" in r]
+        with_it = [r["mean_returns"] + [r["repaired"]["dropped"]["mean_return"]] for r in kept]
+        before_final = [float(norm(returns)[-1]) for returns in with_it]
+        before_over = [float(np.mean(norm(returns))) for returns in with_it]
+        after_final = [float(norm(r["mean_returns"])[-1]) for r in kept]
+        after_over = [float(np.mean(norm(r["mean_returns"]))) for r in kept]
         print(f"{folder.name} ({len(kept)} runs): final {fmt(before_final)} -> {fmt(after_final)}; "
               f"over the evaluations {fmt(before_over)} -> {fmt(after_over)}")  # fmt: skip
 

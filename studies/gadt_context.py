@@ -44,7 +44,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "new-ctx1-policyprompt": dict(algo="gadt", critic="new", context_len=1, train_prompt="policy"),
     # The action tokens carry no action (zeros), in training and at prediction: the context holds the past
     # prompts and states only.
-    "new-ctx10-noactions": dict(algo="gadt", critic="new", context_len=10, policy_kwargs=dict(context_actions=False)),
+    "new-ctx10-noactions": dict(algo="gadt", critic="new", context_len=10, context_actions=False),
     # Three times the actor budget: whether the context's cost is one of training time.
     "new-ctx10-x3": dict(algo="gadt", critic="new", context_len=10, actor_steps_factor=3),
     "new-ctx10-b256": dict(algo="gadt", critic="new-b256", context_len=10, critic_batch_size=256),

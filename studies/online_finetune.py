@@ -87,7 +87,7 @@ def run_adt(task: str, algorithm: str, seed: int, args: argparse.Namespace) -> d
     noise = NormalActionNoise(np.zeros(action_dim), args.noise * np.ones(action_dim))
     model.learn_online(
         args.online_steps, online_fraction=args.online_fraction, utd_ratio=args.utd_ratio, action_noise=noise,
-        relabel_interval=args.relabel_interval, buffer_size=max(args.online_steps, 1_000),
+        online_ramp=args.online_ramp, buffer_size=max(args.online_steps, 1_000),
     )  # fmt: skip
     online = score(model, env_id, args.eval_episodes, seed)
     return {
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--online-steps", type=int, default=20_000)
     parser.add_argument("--online-fraction", type=float, default=0.5)
     parser.add_argument("--utd-ratio", type=float, default=1.0)
-    parser.add_argument("--relabel-interval", type=int, default=100, help="learn_online's (its default)")
+    parser.add_argument("--online-ramp", type=int, default=1_000, help="learn_online's (its default)")
     parser.add_argument("--noise", type=float, default=0.1, help="std of the Gaussian action noise (scaled actions)")
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--out", type=Path, default=Path("benchmark_results/online"))

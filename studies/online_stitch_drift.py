@@ -11,6 +11,11 @@ reaches the critic or the actor), ``offline_more`` (2,000 more offline actor ste
 return, and for each model the first 20 states of an evaluation episode with the critic's V.
 
     OMP_NUM_THREADS=1 python studies/online_stitch_drift.py --seed 0 --out benchmark_results/online/stitch-drift
+
+Its kept results ran on the sb3_adt of before issue 44 (commit 0b8fce2), whose ``learn_online`` relabeled at an
+interval. Since then the actor's batches are labeled when drawn by the critic that acts, so the variants that set
+the interval (``relabel1000``, ``never``, ``relabel100``) are refused; ``studies/online_label_lag.py`` measures
+the design that replaced them.
 """
 
 from __future__ import annotations
@@ -42,10 +47,11 @@ def fine_tune(model: VADT, variant: str, steps: int) -> None:
     if variant == "offline_more":
         model.learn(steps, reset_num_timesteps=False)
         return
+    if variant in ("relabel1000", "never", "relabel100"):
+        raise SystemExit(f"{variant!r} sets the relabeling interval, which learn_online no longer has (see above)")
     noise = None if variant == "noise0" else NormalActionNoise(np.zeros(2), 0.1 * np.ones(2))
-    interval = {"never": 10**9, "relabel100": 100}.get(variant, 1_000)
     model.learn_online(steps, online_fraction=0.0 if variant == "critic_offline" else 0.5, action_noise=noise,
-                       relabel_interval=interval, buffer_size=steps)  # fmt: skip
+                       buffer_size=steps)  # fmt: skip
 
 
 def episode(model: VADT, seed: int) -> list[dict[str, Any]]:

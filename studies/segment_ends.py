@@ -7,9 +7,9 @@ middle step: step 0 gets a K-th of a middle step's loss, and the timestep embedd
 little gradient. d3rlpy's DecisionTransformer draws a segment's *end* uniformly over the transitions instead, so
 every step but the episode's last K - 1 lies in K segments. This trains the suite's DT (or V-ADT, on the suite's
 cached critic) with ends drawn uniformly, everything else as in the suite, and writes its result beside the
-suite's: the algorithms' ``segment_anchor="end"`` (the suite's ``dt-ends``). A segment cut by the episode's start
-is taken from step 0 and padded after its end (masked, no loss), which the causal mask makes equivalent to d3rlpy's
-left padding.
+suite's: the algorithms' ``segment_anchor="end"`` (``dt-ends`` of ``studies/probes.py``). A segment cut by the
+episode's start is taken from step 0 and padded after its end (masked, no loss), which the causal mask makes
+equivalent to d3rlpy's left padding.
 
     python studies/segment_ends.py --dataset walker2d-medium-expert --seeds 0 2 --out benchmark_results/probes
 

@@ -64,3 +64,17 @@ def tiny_model(name: str, datasets: dict):
         return GADT(dataset=datasets["maze"], context_len=4, critic_steps=20, critic_batch_size=64, way_steps=10,
                     policy_kwargs=TRANSFORMER, **TINY)  # fmt: skip
     return HIQL(dataset=datasets["maze"], critic_steps=20, critic_batch_size=64, way_steps=10, batch_size=8, seed=0)
+
+
+def load_study(name: str):
+    """A script of ``studies/`` imported as a module (registered first: its dataclasses look their module up)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "studies" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"studies_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module

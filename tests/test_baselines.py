@@ -174,6 +174,7 @@ def goal_rollouts(n_episodes: int, seed: int, noise: float) -> list:
     return buffers
 
 
+@pytest.mark.slow
 def test_hiql_predicts_held_out_actions_of_a_goal_directed_controller(goal_dataset):
     """
     The learning signal: trained on a noisy goal-directed controller, HIQL (subgoal from the high level, action from
@@ -183,14 +184,17 @@ def test_hiql_predicts_held_out_actions_of_a_goal_directed_controller(goal_datas
 
     from helpers import make_dataset
 
-    make_dataset("test/pointmaze-open-goal-v0", "PointMaze_Open-v3", goal_rollouts(20, seed=0, noise=0.2))
+    # 100 episodes and a 3000-step critic: on 20 episodes and 300 critic steps the error was 0.6x the variance, and a
+    # longer critic on those 20 made it worse (its subgoals fit the few goals seen).
+    make_dataset("test/pointmaze-open-goal-v0", "PointMaze_Open-v3", goal_rollouts(100, seed=0, noise=0.2))
     th.manual_seed(0)
-    model = HIQL(dataset="test/pointmaze-open-goal-v0", batch_size=64, learning_rate=1e-3, critic_steps=300,
-                 critic_batch_size=64, way_steps=5, critic_net_arch=[64, 64], policy_kwargs=dict(net_arch=[64, 64]),
-                 seed=0).learn(500, log_interval=None)  # fmt: skip
+    model = HIQL(dataset="test/pointmaze-open-goal-v0", batch_size=64, learning_rate=1e-3, critic_steps=3000,
+                 critic_batch_size=256, way_steps=5, critic_net_arch=[64, 64], policy_kwargs=dict(net_arch=[64, 64]),
+                 seed=0).learn(1000, log_interval=None)  # fmt: skip
     held_out = goal_rollouts(4, seed=1000, noise=0.0)
     predicted = [model.predict({k: v[:-1] for k, v in b.observations.items()}, deterministic=True)[0] for b in held_out]
     actions = np.concatenate([b.actions for b in held_out])
     mse, variance = np.mean((np.concatenate(predicted) - actions) ** 2), actions.var(axis=0).mean()
-    # Measured: 0.17 against a variance of 0.29 (0.27 with learning_rate=1e-9, a policy that does not learn).
-    assert mse < 0.8 * variance, (mse, variance)
+    # Measured: 0.10 against a variance of 0.29, 0.35x (0.45x and 0.47x on seeds 1 and 2; 0.27, 0.94x, with
+    # learning_rate=1e-9, a policy that does not learn).
+    assert mse < 0.6 * variance, (mse, variance)

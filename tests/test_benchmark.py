@@ -2,6 +2,7 @@
 
 import json
 import os
+import pathlib
 import subprocess
 import sys
 
@@ -10,7 +11,7 @@ import pytest
 import torch as th
 
 from sb3_adt.benchmark.report import diagnostics_table, markdown_table
-from sb3_adt.benchmark.runner import RunResult, build_kwargs, load_results, write_result
+from sb3_adt.benchmark.runner import RunResult, build_kwargs
 from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, algorithm_applies, import_object
 
 
@@ -41,18 +42,24 @@ def test_markdown_table_mean_and_std_over_seeds():
     assert "85.0 ± 5.0" in table and "-3.0 *" in table and "(1 failed)" in table
 
 
-def test_an_evaluation_closing_a_remainder_chunk_is_dropped_when_results_load(tmp_path):
-    """A run evaluated at 6666, 13332, 19998 and 20000 keeps three evaluations, the one at 19998 as its final."""
-    kept = RunResult("d3rlpy-iql", "stitch", "x", 0, steps=[6666, 13332, 19998, 20000],
-                     mean_returns=[1.0, 2.0, 3.0, 4.0], final_returns=[4.0, 4.0], final_return=4.0)  # fmt: skip
-    regular = RunResult("vadt", "stitch", "x", 0, steps=[1000, 2000, 3000], mean_returns=[1.0, 2.0, 3.0],
-                        final_returns=[3.0], final_return=3.0)  # fmt: skip
-    for result in (kept, regular):
-        write_result(result, tmp_path / "runs" / result.algorithm / "stitch" / "seed_0")
-    loaded = {r.algorithm: r for r in load_results(tmp_path)}
-    assert loaded["d3rlpy-iql"].steps == [6666, 13332, 19998] and loaded["d3rlpy-iql"].mean_returns == [1, 2, 3]
-    assert loaded["d3rlpy-iql"].final_return == 3.0 and loaded["d3rlpy-iql"].final_returns == [3.0]
-    assert loaded["vadt"].steps == [1000, 2000, 3000] and loaded["vadt"].final_returns == [3.0]
+def test_no_kept_result_has_an_evaluation_closing_a_remainder_chunk():
+    """
+    Evaluated at 6666, 13332, 19998 and 20000 (``total // n`` left a 2-step chunk), a run counts its last policy twice
+    over its evaluations, on other reset states than the other runs' last: the kept d3rlpy IQL runs were repaired
+    once (studies/repair_remainder_evaluations.py), and no kept result may have such an evaluation.
+    """
+    root = pathlib.Path(__file__).resolve().parent.parent / "benchmark_results"
+    paths = sorted(root.glob("**/runs/*/*/seed_*/result.json"))
+    assert len(paths) > 100  # the kept grids are there
+    remainders = []
+    for path in paths:
+        result = json.loads(path.read_text())
+        steps = result["steps"]
+        if len(steps) >= 3 and steps[-1] - steps[-2] < 0.5 * (steps[-2] - steps[-3]):
+            remainders.append(f"{path.relative_to(root)}: {steps}")
+        if "repaired" in result:  # the evaluation at 19998 is the final one
+            assert result["final_returns"] == [result["mean_returns"][-1]] == [result["final_return"]], path
+    assert not remainders, "\n".join(remainders)
 
 
 def test_diagnostics_table_marks_a_number_without_rows_instead_of_printing_nan():
@@ -148,3 +155,13 @@ def test_without_ray_the_runs_go_one_after_another_in_process(tmp_path):
     assert "one after another in this process (Ray is not installed" in proc.stdout
     results = json.loads((out / "results.json").read_text())
     assert len(results) == len(SUITES["smoke"].algorithms) and all(r["error"] is None for r in results)
+
+
+def test_the_results_page_refuses_to_overwrite_a_page_it_did_not_write(tmp_path):
+    from sb3_adt.benchmark.report import write_results_page
+
+    page = tmp_path / "RESULTS.md"
+    page.write_text("# Results: which algorithm for your data\n\nA page written by hand.\n")
+    with pytest.raises(ValueError, match="not a results page"):
+        write_results_page(tmp_path, page, "cpu", "python -m sb3_adt.benchmark --suite cpu")
+    assert page.read_text() == "# Results: which algorithm for your data\n\nA page written by hand.\n"

@@ -11,7 +11,7 @@ import torch as th
 from sb3_adt.benchmark.diagnostics import critic_diagnostics, discounted_returns
 from sb3_adt.benchmark.report import markdown_table
 from sb3_adt.benchmark.runner import load_results, run_benchmark, run_dir
-from sb3_adt.benchmark.suites import SUITES, algorithm_applies
+from sb3_adt.benchmark.suites import SUITES
 from sb3_adt.benchmark.training import RunResult, _take_lock, critic_key
 
 
@@ -252,80 +252,3 @@ def test_the_results_page_keeps_the_notes_written_below_its_marker(smoke_root, m
     page.write_text(text + "\nV-ADT is ahead here because of X.\n")
     write_results_page(out, page, "smoke", "python -m sb3_adt.benchmark --suite smoke")
     assert page.read_text().split(NOTES_MARKER, 1)[1].strip() == "V-ADT is ahead here because of X."
-
-
-def test_the_probes_suite_is_the_cpu_budget_with_a_longer_critic_and_its_probes_change_one_setting():
-    from sb3_adt.benchmark.training import build_kwargs
-
-    cpu, probes = SUITES["cpu"], SUITES["probes"]
-    assert probes.critic_steps == 60_000 and cpu.critic_steps == 20_000
-    assert (probes.steps, probes.common, probes.transformer) == (cpu.steps, cpu.common, cpu.transformer)
-    dataset = probes.datasets["hopper-medium-replay"]
-    assert dataset == cpu.datasets["hopper-medium-replay"]
-    base = build_kwargs(probes, "vadt", dataset, 0)
-    assert build_kwargs(probes, "vadt-context1", dataset, 0) == {**base, "context_len": 1}
-    # The AWR screen's probes change one setting of V-ADT's defaults of when it began: segment starts drawn.
-    start = build_kwargs(probes, "vadt-start", dataset, 0)
-    assert start == {**base, "segment_anchor": "start"}
-    assert build_kwargs(probes, "vadt-ends", dataset, 0) == {**start, "segment_anchor": "end"}
-    assert build_kwargs(probes, "vadt-qprompt", dataset, 0) == {**start, "train_prompt": "q"}
-    notime = build_kwargs(probes, "vadt-notime", dataset, 0)
-    assert notime == {**start, "policy_kwargs": {**base["policy_kwargs"], "timestep_embedding": False}}
-    assert build_kwargs(cpu, "dt-ends", dataset, 0) == {**build_kwargs(cpu, "dt", dataset, 0), "segment_anchor": "end"}
-
-
-def test_the_goal_probes_change_one_setting_of_gadt_and_run_on_goal_datasets_only():
-    from sb3_adt.benchmark.training import build_kwargs
-
-    goal, cpu = SUITES["awr-goal"], SUITES["cpu"]
-    assert (goal.steps, goal.critic_steps, goal.common, goal.transformer) == (
-        cpu.steps, cpu.critic_steps, cpu.common, cpu.transformer)  # fmt: skip
-    maze = goal.datasets["pointmaze-medium"]
-    assert maze == cpu.datasets["pointmaze-medium"]
-    # One change each from G-ADT's defaults of when the screen ran, drawn starts with the past actions (gadt-start;
-    # ends without past actions are today's default).
-    base = build_kwargs(goal, "gadt", maze, 0)
-    start = build_kwargs(goal, "gadt-start", maze, 0)
-    assert start == {**base, "segment_anchor": "start", "context_actions": True}
-    assert build_kwargs(goal, "gadt-ends", maze, 0) == {**start, "segment_anchor": "end"}
-    for probe, setting in (("gadt-notime", "timestep_embedding"), ("gadt-noactions", "context_actions")):
-        policy_kwargs = {**base["policy_kwargs"], setting: False}
-        assert build_kwargs(goal, probe, maze, 0) == {**start, "policy_kwargs": policy_kwargs}
-    # The probe that became the default is the default spelled out (context_actions=False, drawn ends).
-    spelled = build_kwargs(goal, "gadt-noactions-ends", maze, 0)
-    without_actions = {**base["policy_kwargs"], "context_actions": False}
-    assert spelled == {**base, "segment_anchor": "end", "policy_kwargs": without_actions}
-    assert "context_actions" not in base and "segment_anchor" not in base
-    # A goal probe on a dataset without goals would fail inside G-ADT's constructor: the grid leaves it out.
-    hopper = cpu.datasets["hopper-medium-replay"]
-    assert not any(algorithm_applies(name, hopper) for name in ("gadt", "gadt-ends", "hiql"))
-    assert algorithm_applies("gadt-ends", maze) and algorithm_applies("vadt-b256", hopper)
-
-
-def test_the_markov_probes_change_one_part_of_the_markov_transformer_and_iql_is_evaluated_at_its_steps():
-    from sb3_adt.benchmark.training import build_kwargs
-
-    markov = SUITES["awr-markov"]
-    dataset = markov.datasets["hopper-medium-expert"]
-    assert dataset == SUITES["cpu"].datasets["hopper-medium-expert"]
-    base = build_kwargs(markov, "vadt-markov", dataset, 0)
-    assert (base["context_len"], base["batch_size"], base["learning_rate"]) == (1, 256, 3e-4)
-    policy = base["policy_kwargs"]
-    assert (policy["timestep_embedding"], policy["prompt"], policy["dropout"], policy["n_layers"]) == (
-        False,
-        "none",
-        0.0,
-        3,
-    )
-    for probe, change in (
-        ("vadt-markov-nonorm", {"embedding_norm": False}),
-        ("vadt-markov-nowd", {"weight_decay": 0.0}),
-        ("vadt-markov-1layer", {"n_layers": 1}),
-        ("vadt-markov-d256", {"d_model": 256}),
-    ):
-        assert build_kwargs(markov, probe, dataset, 0) == {**base, "policy_kwargs": {**policy, **change}}
-    assert build_kwargs(markov, "vadt-markov-lr1e-4", dataset, 0) == {**base, "learning_rate": 1e-4}
-    # The MLP reference shares the batch, the steps and the evaluations, so each evaluation meets the same resets.
-    iql = build_kwargs(markov, "iql-b256", dataset, 0)
-    assert iql["batch_size"] == 256 and iql == {**build_kwargs(markov, "iql", dataset, 0), "batch_size": 256}
-    assert set(markov.algorithms) >= {"vadt-markov", "vadt-markov-nonorm", "iql-b256"}

@@ -132,7 +132,7 @@ def test_segment_anchor_decides_which_steps_are_trained_less(short_dataset, anch
 
 def test_segment_sampler_refuses_an_unknown_anchor(short_dataset):
     data = OfflineData.from_minari(short_dataset)
-    with pytest.raises(ValueError, match="anchor must be one of 'start', 'end', got 'middle'"):
+    with pytest.raises(ValueError, match="anchor must be one of 'start', 'end', 'mixed', got 'middle'"):
         SegmentSampler(data.states, data.actions, np.zeros((data.n_steps, 0)), np.ones(data.n_steps),
                        data.timesteps, data.episode_starts, data.episode_lengths, 4, anchor="middle")  # fmt: skip
 

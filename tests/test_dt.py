@@ -80,7 +80,7 @@ def test_segment_anchor_reaches_the_sampler_and_is_saved(pendulum_dataset, tmp_p
     loaded = DT.load(tmp_path / "dt.zip", dataset="test/pendulum-mixed-v0").learn(2)
     assert loaded.segment_anchor == "end" and loaded._segment_sampler.anchor == "end"
     assert DT("TransformerPolicy", dataset="test/pendulum-mixed-v0", **SMALL).segment_anchor == "start"
-    with pytest.raises(ValueError, match="segment_anchor must be one of 'start', 'end', got 'begin'"):
+    with pytest.raises(ValueError, match="segment_anchor must be one of 'start', 'end', 'mixed', got 'begin'"):
         DT("TransformerPolicy", dataset="test/pendulum-mixed-v0", segment_anchor="begin", **SMALL)
 
 

@@ -423,7 +423,9 @@ def test_the_context_drops_past_actions_by_default_and_keeps_them_on_request(sma
     assert small_gadt.context_actions is False and transformer.context_actions is False
     with_actions = GADT(dataset=play_data, critic_steps=2, context_actions=True, **SMALL)
     assert with_actions.policy.transformer.context_actions is True
-    # policy_kwargs, SB3's place for the network's settings, overrides the argument.
+    # The argument is the one way; a call of before it, through policy_kwargs, still works and says so.
     settings = {**SMALL, "policy_kwargs": {**SMALL["policy_kwargs"], "context_actions": True}}
-    override = GADT(dataset=play_data, critic_steps=2, **settings)
-    assert override.policy.transformer.context_actions is True
+    with pytest.warns(FutureWarning, match=r"pass GADT\(context_actions=True\), G-ADT's own argument"):
+        old_call = GADT(dataset=play_data, critic_steps=2, **settings)
+    assert old_call.context_actions is True and old_call.policy.transformer.context_actions is True
+    assert "context_actions" not in old_call.policy_kwargs

@@ -5,7 +5,6 @@ maze datasets record (where ``is_success`` is read only at the time limit).
 
 import ast
 import pathlib
-import re
 
 import pytest
 
@@ -64,4 +63,8 @@ def test_the_recorded_env_is_continuing_so_success_needs_the_override(umaze):
     terminated, truncated, _, steps = expert_episode(env, seed=0)
     assert truncated and not terminated and steps == env.spec.max_episode_steps
     env.close()
-    assert re.search(r"continuing_task=False", recover_env.__doc__ or "")
+    # The override recover_env's docstring gives: its keywords reach the env, whose episode then ends at the goal.
+    env = recover_env(umaze, continuing_task=False)
+    terminated, truncated, success, steps = expert_episode(env, seed=0)
+    assert terminated and not truncated and success and steps < env.spec.max_episode_steps
+    env.close()

@@ -7,14 +7,14 @@ import minari
 import numpy as np
 import pytest
 import torch as th
-from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+from stable_baselines3.common.callbacks import CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from test_save_load import differing
 
-from sb3_adt import DT, GADT, IQL, VADT
+from sb3_adt import DT, GADT, HIQL, IQL, VADT
 from sb3_adt.common.datasets import OfflineData
 from sb3_adt.common.online_buffer import OnlineBuffer, check_buffer_memory
 from sb3_adt.common.relabel import dataset_tensors
@@ -39,6 +39,10 @@ def noise(mean=SHIFT, sigma=0.1):
 
 @pytest.fixture(scope="module")
 def d_only(minari_root):
+    return d_only_data()
+
+
+def d_only_data():
     """Random-action episodes of the stitch env started at d only: the region around a (the env's start) lacks."""
     register_stitch_env()
     dataset_id = "test/stitch-d-only-v0"
@@ -54,14 +58,17 @@ def model_of(algorithm, data, env=STITCH_ENV_ID, seed=0, **kwargs):
 def fine_tuned(algorithm, data, online_fraction, steps=200, **kwargs):
     model = model_of(algorithm, data)
     model.learn(20)
-    return model.learn_online(steps, online_fraction=online_fraction, action_noise=noise(), relabel_interval=40,
+    return model.learn_online(steps, online_fraction=online_fraction, action_noise=noise(), online_ramp=0,
                               utd_ratio=2.0, **kwargs)  # fmt: skip
 
 
 def actor_error(model, data):
     """The actor's mean squared error, in the scaled action space, on the segments of ``data`` (its own actions)."""
     states, _, actions = dataset_tensors(data, model.policy, model.device)
-    prompts, _ = model._relabel_online(data, states, actions)
+    with th.no_grad():  # the critic's labels of the rows (DT's: their returns-to-go)
+        critic = model.policy.critic is not None
+        labels = model._relabel(np.arange(len(states)), states, actions) if critic else None
+        prompts, _ = labels or model._relabel_online(data, states, actions)
     model.policy.set_training_mode(False)
     errors = []
     with th.no_grad():
@@ -113,40 +120,6 @@ def test_online_episodes_reach_the_critic_and_the_actor(algorithm, d_only):
         assert mixed._online_critic_updates == control._online_critic_updates == 2 * 200
 
 
-def test_the_prompts_v_adt_acts_on_stay_those_its_actor_trains_on(d_only):
-    """
-    V-ADT acts on the value prompt of its current critic, while its actor trains on the prompts of the last
-    relabeling; fine-tuning moves the critic, so the two drift apart between relabelings (the drift that broke the
-    stitch policy at a relabeling every 1,000 env steps). Measured at every env step: with the default interval
-    the largest drift is a fraction of the one of a run never relabeled; and the run ends relabeled.
-    """
-
-    class Drift(BaseCallback):
-        largest = 0.0
-
-        def _on_step(self) -> bool:
-            sampler = self.model._segment_sampler  # between steps, the offline segments
-            with th.no_grad():
-                acting = self.model.policy.high_level(sampler.states).reshape(sampler.prompts.shape)
-            self.largest = max(self.largest, float((acting - sampler.prompts).abs().max()))
-            return True
-
-    def largest_drift(**kwargs):
-        model, drift = model_of(VADT, d_only), Drift()
-        model.learn(20)
-        model.learn_online(600, action_noise=noise(), callback=drift, **kwargs)
-        assert drift.n_calls == 600
-        sampler = model._segment_sampler
-        with th.no_grad():
-            acting = model.policy.high_level(sampler.states).reshape(sampler.prompts.shape)
-        th.testing.assert_close(acting, sampler.prompts, msg="relabeled at the end")
-        return drift.largest
-
-    default, never = largest_drift(), largest_drift(relabel_interval=10**6)
-    print(f"largest prompt drift {default:.4f} (default interval) against {never:.4f} (never relabeled)")
-    assert default < 0.5 * never, (default, never)
-
-
 def test_the_context_records_the_action_taken_and_dt_gets_its_rewards(d_only):
     for algorithm in (VADT, DT):
         model = model_of(algorithm, d_only, env=DummyVecEnv([lambda: gym.make(STITCH_ENV_ID)] * 2))
@@ -169,7 +142,7 @@ def test_the_context_records_the_action_taken_and_dt_gets_its_rewards(d_only):
 def test_the_offline_dataset_is_untouched(algorithm, d_only):
     model = model_of(algorithm, d_only)
     before = {name: np.array(value, copy=True) for name, value in vars(d_only).items() if isinstance(value, np.ndarray)}
-    model.learn_online(100, action_noise=noise(), relabel_interval=20)
+    model.learn_online(100, action_noise=noise())
     assert model.replay_buffer.n_episodes == 5 and model.data is d_only
     for name, value in before.items():
         after = getattr(d_only, name)
@@ -204,7 +177,7 @@ def test_the_buffer_is_first_in_first_out_by_whole_episodes():
 @pytest.mark.parametrize("algorithm", ALGORITHMS, ids=lambda cls: cls.__name__)
 def test_save_and_load_of_an_online_run_with_its_replay_buffer(algorithm, d_only, tmp_path):
     model = model_of(algorithm, d_only)
-    model.learn_online(100, action_noise=noise(), relabel_interval=20)
+    model.learn_online(100, action_noise=noise())
     model.save(tmp_path / "model.zip")
     model.save_replay_buffer(tmp_path / "buffer")
     loaded = algorithm.load(tmp_path / "model.zip", dataset=d_only, env=gym.make(STITCH_ENV_ID))
@@ -232,7 +205,7 @@ def test_a_saved_online_run_resumes_exactly(algorithm, d_only, tmp_path):
         return make_vec_env(STITCH_ENV_ID, n_envs=1, seed=seed)
 
     def settings():
-        return dict(action_noise=noise(), relabel_interval=30)
+        return dict(action_noise=noise())
 
     straight = model_of(algorithm, d_only)
     straight.learn_online(110, env=env(1), **settings())  # 5 episodes and 10 steps of a sixth
@@ -252,7 +225,7 @@ def test_a_saved_online_run_resumes_exactly(algorithm, d_only, tmp_path):
 
 @pytest.mark.parametrize("algorithm", [VADT, DT], ids=lambda cls: cls.__name__)
 def test_the_same_seed_gives_the_same_online_run(algorithm, d_only):
-    runs = [model_of(algorithm, d_only).learn_online(60, action_noise=noise(), relabel_interval=20) for _ in range(2)]
+    runs = [model_of(algorithm, d_only).learn_online(60, action_noise=noise()) for _ in range(2)]
     assert differing(*runs) == []
     assert runs[0].replay_buffer.as_data().fingerprint() == runs[1].replay_buffer.as_data().fingerprint()
 
@@ -316,7 +289,12 @@ def test_gadt_and_hiql_refuse_with_the_reason(minari_root):
     dataset_id = "test/umaze-online-v0"
     if dataset_id not in minari.list_local_datasets():
         make_dataset(dataset_id, "PointMaze_UMaze-v3", random_rollouts("PointMaze_UMaze-v3", 3, 15, seed=7))
-    model = GADT(dataset=dataset_id, way_steps=5, critic_steps=1, batch_size=8, context_len=5, seed=0,
-                 policy_kwargs=dict(d_model=16, n_layers=1))  # fmt: skip
-    with pytest.raises(NotImplementedError, match="GADT.learn_online is not available: .*hindsight goal relabeling"):
-        model.learn_online(10)
+    gadt = GADT(dataset=dataset_id, way_steps=5, critic_steps=1, batch_size=8, context_len=5, seed=0,
+                policy_kwargs=dict(d_model=16, n_layers=1))  # fmt: skip
+    hiql = HIQL(dataset=dataset_id, way_steps=5, critic_steps=1, batch_size=8, seed=0)
+    for model in (gadt, hiql):
+        name = type(model).__name__
+        with pytest.raises(NotImplementedError, match=f"{name}.learn_online is not available: .*hindsight goal relab"):
+            model.learn_online(10)
+        # Refused before anything ran: no env step, no buffer.
+        assert model.num_timesteps == 0 and model.replay_buffer is None

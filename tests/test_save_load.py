@@ -403,6 +403,17 @@ def test_a_zip_saved_before_a_default_changed_trains_on_as_it_was_trained(
     assert algorithm.load(old, segment_anchor="end").segment_anchor == "end"  # a keyword of load still wins
 
 
+def acted(model, obs: dict[str, np.ndarray]) -> np.ndarray:
+    """The actions ``model`` takes on 2 envs over the recorded steps of ``obs``, its context carried along."""
+    state, actions = None, []
+    for t in range(len(obs["observation"])):
+        starts = np.array([t == 0] * 2)
+        action, state = model.predict({key: value[t] for key, value in obs.items()}, state, episode_start=starts,
+                                      deterministic=True)  # fmt: skip
+        actions.append(action)
+    return np.array(actions)
+
+
 def test_a_gadt_zip_saved_before_context_without_actions_acts_with_its_past_actions(umaze_dataset, tmp_path):
     # context_actions became False for G-ADT; a zip written before that was trained, and must act, on its past
     # actions, so the policy it rebuilds has to see them (the same weights load either way).
@@ -411,7 +422,37 @@ def test_a_gadt_zip_saved_before_context_without_actions_acts_with_its_past_acti
     path = tmp_path / "new.zip"
     model.save(path)
     old = zip_without_attribute(path, tmp_path / "before.zip", "context_actions")
-    assert GADT.load(path).policy.transformer.context_actions is False
     loaded = GADT.load(old)
     assert loaded.context_actions is True and loaded.policy.transformer.context_actions is True
     assert GADT.load(old, context_actions=False).policy.transformer.context_actions is False
+    record = json.loads((LEGACY / "legacy_0.1.0_actions.json").read_text())  # PointMaze UMaze steps, 2 envs
+    obs = {key: np.asarray(value, np.float32) for key, value in record["observations"].items()}
+    without, with_past = acted(GADT.load(path), obs), acted(loaded, obs)
+    # The first step has no past action; every later one reads them, as the weights with the past actions do.
+    np.testing.assert_array_equal(with_past[0], without[0])
+    assert all(not np.allclose(with_past[t], without[t], rtol=0, atol=1e-6) for t in range(1, len(with_past)))
+    np.testing.assert_array_equal(with_past, acted(GADT.load(path, context_actions=True), obs))
+
+
+def test_a_gadt_zip_whose_policy_kwargs_set_the_past_actions_acts_as_it_was_trained(umaze_dataset, tmp_path):
+    # Zips of the calls of before the argument was the one way (the gadt-noactions probe's): the attribute says
+    # True, the policy_kwargs False, and the policy was built with the policy_kwargs'.
+    model = GADT("TransformerPolicy", umaze_dataset, **GADT_SMALL).learn(2)
+    path = tmp_path / "new.zip"
+    model.save(path)
+    both = tmp_path / "both.zip"
+    with zipfile.ZipFile(path) as source, zipfile.ZipFile(both, "w") as target:
+        for item in source.infolist():
+            payload = source.read(item)
+            if item.filename == "data":
+                data = json.loads(payload)
+                data["context_actions"] = True
+                data["policy_kwargs"] = {**data["policy_kwargs"], "context_actions": False}
+                payload = json.dumps(data).encode()
+            target.writestr(item, payload)
+    loaded = GADT.load(both)
+    assert loaded.context_actions is False and loaded.policy.transformer.context_actions is False
+    assert "context_actions" not in loaded.policy_kwargs
+    record = json.loads((LEGACY / "legacy_0.1.0_actions.json").read_text())
+    obs = {key: np.asarray(value, np.float32) for key, value in record["observations"].items()}
+    np.testing.assert_array_equal(acted(loaded, obs), acted(GADT.load(path), obs))

@@ -124,5 +124,11 @@ def test_steps_past_the_data_are_clamped_onto_a_row_the_data_trains(pendulum_dat
     model.policy.optimizer.zero_grad()
     pred = model.policy.transformer(batch.prompts, batch.states, batch.actions, batch.timesteps)
     (pred - batch.actions).pow(2).mul(batch.masks[..., None]).sum().backward()
-    clamped = th.tensor([[last + 50]]).clamp(0, model.policy.transformer.max_timestep - 1)
-    assert float(table.grad[int(clamped)].abs().sum()) > 0
+    assert last == model.policy.transformer.max_timestep - 1
+    assert float(table.grad[last].abs().sum()) > 0
+    # A step past the table (a longer evaluation episode) reads that row: the same tokens, and no index error.
+    transformer = model.policy.transformer.eval()
+    inputs = (batch.prompts[:4], batch.states[:4], batch.actions[:4])
+    past = transformer.embed(*inputs, th.full_like(batch.timesteps[:4], last + 50))
+    assert th.equal(past, transformer.embed(*inputs, th.full_like(batch.timesteps[:4], last)))
+    assert not th.equal(past, transformer.embed(*inputs, th.full_like(batch.timesteps[:4], last - 1)))

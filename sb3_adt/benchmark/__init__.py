@@ -1,5 +1,5 @@
 """
-The benchmark runner: ``python -m sb3_adt.benchmark --suite {smoke,quick,cpu,probes,paper} --algos ... --seeds N``.
+The benchmark runner: ``python -m sb3_adt.benchmark --suite {smoke,quick,cpu,cpu-time,paper} --algos ... --seeds N``.
 
 Every (algorithm, dataset, seed) of a suite gets the same budget of gradient steps, is logged through SB3's
 logger and evaluated periodically; the grid runs in parallel through Ray and ends with a table of normalized

@@ -14,11 +14,13 @@ d3rlpy is optional (``make bench-deps``); without it these runs fail with an err
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from sb3_adt.benchmark.budget import CPUClock
 from sb3_adt.benchmark.checkpoint import PeerCheckpoint
 from sb3_adt.common.datasets import OfflineData
 
@@ -134,6 +136,39 @@ def _fit_and_evaluate(
     return steps, returns
 
 
+class _BudgetSpent(Exception):
+    """Raised from d3rlpy's step callback to end ``fit`` at the budget (d3rlpy has no other way to stop it)."""
+
+
+def _fit_for_cpu_time(
+    algo: Any,
+    dataset: Any,
+    clock: CPUClock,
+    evaluate: Callable[[Any], Any],
+    policy: Callable[[Any], D3rlpyPolicy],
+) -> tuple[list[int], list[list[float]]]:
+    """
+    Fit until ``clock`` has spent its budget, evaluating each time it passes one of its points (the evaluations
+    off the clock), as sb3_adt's runs under a CPU budget are; returns the steps and the episode returns.
+    """
+    import d3rlpy
+
+    steps: list[int] = []
+    returns: list[list[float]] = []
+
+    def on_step(algo: Any, epoch: int, total_step: int) -> None:
+        if clock.due():
+            clock.evaluate(lambda: returns.append(evaluate(policy(algo))))
+            steps.append(int(total_step))
+        if clock.exhausted():
+            raise _BudgetSpent
+
+    with contextlib.suppress(_BudgetSpent):
+        algo.fit(dataset, n_steps=10**9, n_steps_per_epoch=10**9, show_progress=False, save_interval=10**9,
+                 logger_adapter=d3rlpy.logging.NoopAdapterFactory(), callback=on_step)  # fmt: skip
+    return steps, returns
+
+
 def train_d3rlpy_iql(
     data: OfflineData,
     settings: dict[str, Any],
@@ -141,6 +176,7 @@ def train_d3rlpy_iql(
     seed: int,
     evaluate: Callable[[Any], Any],
     checkpoint: PeerCheckpoint | None = None,
+    clock: CPUClock | None = None,
 ) -> tuple[list[int], list[list[float]]]:
     """
     d3rlpy's IQL: ``critic_steps`` joint updates (its critic and actor learn together) at the critic batch size, so
@@ -154,6 +190,7 @@ def train_d3rlpy_iql(
     :param seed: the run's seed
     :param evaluate: a policy -> its evaluation episodes' returns
     :param checkpoint: where the run is saved after each evaluation, and resumed from (None: not saved)
+    :param clock: a CPU budget (:mod:`sb3_adt.benchmark.budget`) in place of the step budget
     """
     d3rlpy = import_d3rlpy()
     d3rlpy.seed(seed)
@@ -168,6 +205,8 @@ def train_d3rlpy_iql(
         observation_scaler=d3rlpy.preprocessing.StandardObservationScaler(), reward_scaler=reward_scaler,
     ).create(device="cpu:0")  # fmt: skip
     dataset = mdp_dataset(d3rlpy, data)
+    if clock is not None:
+        return _fit_for_cpu_time(algo, dataset, clock, evaluate, D3rlpyPolicy)
     return _fit_and_evaluate(d3rlpy, algo, dataset, budget["critic_steps"], budget["n_evaluations"], evaluate,
                              D3rlpyPolicy, checkpoint)  # fmt: skip
 
@@ -179,6 +218,7 @@ def train_d3rlpy_dt(
     seed: int,
     evaluate: Callable[[Any], Any],
     checkpoint: PeerCheckpoint | None = None,
+    clock: CPUClock | None = None,
 ) -> tuple[list[int], list[list[float]]]:
     """
     d3rlpy's DecisionTransformer with sb3_adt's DT settings: ``steps`` updates at ``batch_size``, context, width,
@@ -191,6 +231,7 @@ def train_d3rlpy_dt(
     :param seed: the run's seed
     :param evaluate: a policy -> its evaluation episodes' returns
     :param checkpoint: where the run is saved after each evaluation, and resumed from (None: not saved)
+    :param clock: a CPU budget (:mod:`sb3_adt.benchmark.budget`) in place of the step budget
     """
     d3rlpy = import_d3rlpy()
     d3rlpy.seed(seed)
@@ -212,5 +253,7 @@ def train_d3rlpy_dt(
     ).create(device="cpu:0")  # fmt: skip
     dataset = mdp_dataset(d3rlpy, data)
     target = float(data.episode_returns().max())
+    if clock is not None:
+        return _fit_for_cpu_time(algo, dataset, clock, evaluate, lambda algo: D3rlpyPolicy(algo, target_return=target))
     return _fit_and_evaluate(d3rlpy, algo, dataset, budget["steps"], budget["n_evaluations"], evaluate,
                              lambda algo: D3rlpyPolicy(algo, target_return=target), checkpoint)  # fmt: skip

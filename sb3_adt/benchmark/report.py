@@ -94,6 +94,7 @@ def write_report(
     # Without matplotlib the tables above are the report; the runner said so before its first run.
     if plotting_available():
         plot_curves(results, out / "learning_curves.png", suite)
+        plot_cpu_time(results, out, suite)
 
 
 def markdown_table(
@@ -242,6 +243,18 @@ def plot_curves(results: list[Any], path: Path, suite: str) -> None:
     plt.close(plot_learning_curves(results, path, title=f"sb3_adt benchmark: suite {suite}"))
 
 
+def plot_cpu_time(results: list[Any], out: Path, suite: str) -> None:
+    """For the runs under a CPU budget: ``cpu_curves_<dataset>.png``, score against CPU-minutes, one per dataset."""
+    import matplotlib.pyplot as plt
+
+    from sb3_adt.plots import plot_cpu_curves
+
+    timed = [r for r in results if getattr(r, "cpu_budget_s", None) and not r.error]
+    for dataset in sorted({r.dataset for r in timed}):
+        plt.close(plot_cpu_curves(timed, dataset, out / f"cpu_curves_{dataset}.png",
+                                  title=f"{dataset} (suite {suite})"))  # fmt: skip
+
+
 def write_results_page(out: Path, page: Path, suite: str, command: str) -> None:
     """
     A results page (markdown) from a grid's report under ``out``: the command, the date, the machine and the
@@ -264,6 +277,12 @@ def write_results_page(out: Path, page: Path, suite: str, command: str) -> None:
     from importlib.metadata import PackageNotFoundError, version
 
     out, page = Path(out), Path(page)
+    # A page this function did not write (RESULTS.md, which studies/results_page.py makes) is never overwritten.
+    if page.exists() and not page.read_text().startswith(f"# Results: the `{suite}` suite"):
+        raise ValueError(
+            f"{page} exists and is not a results page of the '{suite}' suite written by --results-md; nothing was "
+            "written. Pass another path (the report's own page is rebuilt from the runs on disk at any time)."
+        )
     figure = page.parent / "docs" / "results" / f"{suite}_learning_curves.png"
     drawn = plotting_available() and (out / "learning_curves.png").is_file()
     if drawn:

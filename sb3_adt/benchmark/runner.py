@@ -16,11 +16,12 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, fields
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 from typing import Any
 
-from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, algorithm_applies, load_offline_data
+from sb3_adt.benchmark import cluster
+from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, algorithm_applies, ensure_dataset, load_offline_data
 from sb3_adt.benchmark.training import RunResult, build_kwargs, run_provenance, train_and_evaluate
 
 __all__ = ["RunResult", "build_kwargs", "load_results", "run_benchmark", "train_and_evaluate"]
@@ -36,6 +37,10 @@ def run_dir(out: Path, algorithm: str, dataset: str, seed: int) -> Path:
 def write_result(result: RunResult, directory: Path) -> None:
     """Write a run's result as soon as it ends (to a temporary name first, so that no half file is ever read)."""
     directory.mkdir(parents=True, exist_ok=True)
+    # Relative to the folder the grid runs from (the repository's root for the kept grids), so that a kept result
+    # names no folder of the machine it ran on.
+    if os.path.isabs(result.log_dir) and Path(result.log_dir).is_relative_to(Path.cwd()):
+        result.log_dir = os.path.relpath(result.log_dir)
     if not result.provenance:
         result.provenance = run_provenance()
     tmp = directory / f"{RESULT_FILE}.tmp"
@@ -49,29 +54,8 @@ def load_results(out: str | os.PathLike) -> list[RunResult]:
     results = []
     for path in sorted(Path(out).glob(f"runs/*/*/seed_*/{RESULT_FILE}")):
         raw = json.loads(path.read_text())
-        results.append(drop_remainder_evaluation(RunResult(**{k: v for k, v in raw.items() if k in known})))
+        results.append(RunResult(**{k: v for k, v in raw.items() if k in known}))
     return results
-
-
-def drop_remainder_evaluation(result: RunResult) -> RunResult:
-    """
-    ``result`` without an evaluation that closes a chunk under half the evaluation interval long, the one before
-    it taken as the final one. The d3rlpy IQL runs kept from before the peers evaluated at the package's fractions
-    of the budget were evaluated at steps 6666, 13332, 19998 and 20000 (``total // n`` left a 2-step chunk): their
-    last policy was counted twice over the evaluations, and met other reset states than the other runs' last.
-    """
-    steps = result.steps
-    if len(steps) < 3 or len(result.mean_returns) != len(steps):
-        return result
-    if steps[-1] - steps[-2] >= 0.5 * (steps[-2] - steps[-3]):
-        return result
-    result.steps, result.mean_returns = steps[:-1], result.mean_returns[:-1]
-    result.normalized = result.normalized[:-1] if result.normalized else result.normalized
-    # The episodes of the kept evaluation are not in result.json, their mean is: a mean of normalized returns is
-    # the normalized mean.
-    result.final_return = result.mean_returns[-1]
-    result.final_returns = [result.final_return]
-    return result
 
 
 def peers_available() -> bool:
@@ -82,6 +66,8 @@ def peers_available() -> bool:
 
 
 def _run_task(*args: Any, **kwargs: Any) -> RunResult:
+    # Each start says where it ran: a run lost with its node and submitted again has two lines.
+    attempt = cluster.record_attempt(args[7])
     try:
         result = train_and_evaluate(*args, **kwargs)
     except Exception as error:  # a failed run is reported in the results, it does not stop the grid
@@ -91,6 +77,7 @@ def _run_task(*args: Any, **kwargs: Any) -> RunResult:
         suite = args[3]
         result = RunResult(algorithm, dataset_name, suite.datasets[dataset_name].dataset_id, seed, log_dir=args[7])
         result.error = "".join(traceback.format_exception(error))[-2000:]
+    result.provenance = {**run_provenance(), "node": {k: v for k, v in attempt.items() if k != "started"}}
     # Written by the worker as soon as it ends, so that a grid stopped later keeps it (on a cluster without a
     # shared disk the driver writes it again where the report reads it).
     write_result(result, Path(args[7]))
@@ -110,6 +97,10 @@ def run_benchmark(
     progress: bool = True,
     retry_failed: bool = False,
     report_only: bool = False,
+    cpu_minutes: float | None = None,
+    gpus_per_run: float = 0.0,
+    lost_retries: int = cluster.LOST_RUN_RETRIES,
+    use_ray: bool = True,
 ) -> list[RunResult]:
     """
     Run every (algorithm, dataset, seed) of a suite with the same budget through Ray, then write
@@ -132,30 +123,47 @@ def run_benchmark(
     :param ray_address: address of a running Ray cluster (``"auto"`` for the local ``ray start --head``); None
         starts a local instance
     :param num_cpus: CPUs of the local Ray instance (default: all); each run takes one
-    :param threads: torch threads per run
+    :param threads: torch threads per run; each run reserves as many CPUs of its Ray node
     :param verbose: 1 prints each run's SB3 logger output (forwarded by Ray)
     :param progress: show a progress bar and a line per finished run
     :param retry_failed: run again the runs whose result is a failure
     :param report_only: run nothing, rebuild the report from the results on disk
+    :param cpu_minutes: give every run this many CPU-minutes (:mod:`sb3_adt.benchmark.budget`) in place of the
+        suite's budget (None: the suite's own, steps for most suites, 15 CPU-minutes for ``cpu-time``)
+    :param gpus_per_run: GPUs each run reserves (Ray's ``num_gpus``), which then trains with ``device="cuda"``;
+        an error when no node has them. 0: the runs train on CPU
+    :param lost_retries: how many times a run lost with its Ray worker or node (killed, out of memory, the machine
+        gone) is submitted again, going on from its last checkpoint, before it is recorded as failed
+    :param use_ray: False runs the grid one run after another in this process, as without Ray installed (a small
+        grid, or a machine too busy for Ray's start-up)
     :return: the results of the grid found on disk after running (finished now or earlier)
     """
-    ray: Any
+    ray: Any = None
+    if not use_ray and (ray_address is not None or gpus_per_run):
+        raise ValueError("use_ray=False (--no-ray) runs in this process: it takes no ray_address or gpus_per_run")
     try:
-        import ray
+        if use_ray:
+            import ray
     except ImportError:
         if ray_address is not None:
             raise ImportError(
                 f"ray_address={ray_address!r} needs Ray: pip install 'ray[default]' (or sb3_adt's extra)."
             ) from None
-        ray = None
 
     from sb3_adt.benchmark.report import PLOTS_MISSING, plotting_available, write_report
 
     suite = SUITES[suite_name]
+    if cpu_minutes is not None:
+        if cpu_minutes <= 0:
+            raise ValueError(f"cpu_minutes must be positive, got {cpu_minutes}")
+        suite = replace(suite, cpu_minutes=float(cpu_minutes))
     algorithms = list(algorithms or suite.algorithms)
     unknown = [a for a in algorithms if a not in ALGORITHMS]
     if unknown:
-        raise ValueError(f"Unknown algorithms {unknown}; known: {sorted(ALGORITHMS)}")
+        raise ValueError(
+            f"Unknown algorithms {unknown}; known: {sorted(ALGORITHMS)}. The repository's study probes (vadt-start, "
+            "vadt-notime, ...) are registered by their script: python studies/probes.py takes this command's options."
+        )
     names = list(datasets or suite.datasets)
     missing = [d for d in names if d not in suite.datasets]
     if missing:
@@ -198,19 +206,34 @@ def run_benchmark(
         if skipped_peers:
             print(f"[benchmark] d3rlpy is not installed: {skipped_peers} left out (make bench-deps)", flush=True)
 
-    loaded: dict[str, tuple[Any, Any, tuple[float, float] | None]] = {}
-    for name in sorted({name for _, name, _ in jobs}, key=names.index):
-        if progress:
-            print(f"[benchmark] dataset {name}: {suite.datasets[name].dataset_id}", flush=True)
-        loaded[name] = load_offline_data(suite.datasets[name])
-    _check_same_data(on_disk.values(), {name: value[0].fingerprint() for name, value in loaded.items()}, out)
-
-    critic_dir = str((out / "critics").resolve())
+    _check_same_budget(on_disk.values(), suite, out)
+    # Ray before the datasets, so that a cluster that cannot take the runs says so before any work.
+    if gpus_per_run:
+        suite = cluster.on_gpu(suite)
+    if jobs and ray is None:
+        cluster.run_resources(threads, gpus_per_run)  # the arguments' own errors
+        if gpus_per_run:
+            cluster.check_local_gpu()
     if jobs and ray is not None and not ray.is_initialized():
         if ray_address is not None:
             ray.init(address=ray_address, log_to_driver=verbose > 0 or progress)
         else:
             ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=verbose > 0)
+    if jobs and ray is not None:
+        cluster.check_resources(ray.nodes(), threads, gpus_per_run)
+    loaded: dict[str, tuple[Any, Any, tuple[float, float] | None]] = {}
+    # The CPU seconds of each dataset's reading and flattening, which a run under a CPU budget is charged.
+    flatten_cpu: dict[str, float] = {}
+    for name in sorted({name for _, name, _ in jobs}, key=names.index):
+        if progress:
+            print(f"[benchmark] dataset {name}: {suite.datasets[name].dataset_id}", flush=True)
+        ensure_dataset(suite.datasets[name])  # made once by its recipe: not the algorithms' cost
+        before = time.process_time()
+        loaded[name] = load_offline_data(suite.datasets[name])
+        flatten_cpu[name] = time.process_time() - before
+    _check_same_data(on_disk.values(), {name: value[0].fingerprint() for name, value in loaded.items()}, out)
+
+    critic_dir = str((out / "critics").resolve())
     bar = None
     if progress and jobs:
         from tqdm.auto import tqdm
@@ -219,7 +242,10 @@ def run_benchmark(
             where = "one after another in this process (Ray is not installed; with `pip install 'ray[default]'` "
             where += "they run in parallel)"
         else:
-            where = f"on Ray ({ray.cluster_resources().get('CPU', 0):.0f} CPUs)"
+            resources = ray.cluster_resources()
+            alive = sum(node["Alive"] for node in ray.nodes())
+            where = f"on Ray ({resources.get('CPU', 0):.0f} CPUs, {alive} node(s)"
+            where += f", {resources.get('GPU', 0):g} GPUs)" if gpus_per_run else ")"
         print(f"[benchmark] {total} runs {where}", flush=True)
         bar = tqdm(total=total, desc="runs", unit="run")
     results: list[RunResult] = []
@@ -245,23 +271,44 @@ def run_benchmark(
         try:
             for algorithm, name, seed in jobs:
                 finished(_run_task(*task_args(algorithm, name, seed), threads=threads, verbose=verbose,
-                                   critic_dir=critic_dir))  # fmt: skip
+                                   critic_dir=critic_dir, charged_cpu_s=flatten_cpu[name],
+                                   spec=ALGORITHMS[algorithm]))  # fmt: skip
         finally:
             th.set_num_threads(caller_threads)
     elif jobs:
-        remote = ray.remote(num_cpus=1)(_run_task)
+        remote = ray.remote(**cluster.remote_options(threads, gpus_per_run))(_run_task)
         refs_in_store = {name: ray.put(value[0]) for name, value in loaded.items()}
-        pending = {}
-        for algorithm, name, seed in jobs:
+
+        def submit(algorithm: str, name: str, seed: int) -> Any:
             args = list(task_args(algorithm, name, seed))
             args[4] = refs_in_store[name]
-            pending[remote.remote(*args, threads=threads, verbose=verbose, critic_dir=critic_dir)] = (
-                algorithm, name, seed)  # fmt: skip
+            # The spec travels with the run, so that a study's probes, registered in this process, run anywhere.
+            return remote.remote(*args, threads=threads, verbose=verbose, critic_dir=critic_dir,
+                                 charged_cpu_s=flatten_cpu[name], spec=ALGORITHMS[algorithm])  # fmt: skip
+
+        pending = {submit(*key): key for key in jobs}
+        losses: dict[tuple[str, str, int], int] = {}
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             for task in ready:
-                pending.pop(task)
-                finished(ray.get(task))
+                key = pending.pop(task)
+                try:
+                    result = ray.get(task)
+                except Exception as error:
+                    if not cluster.is_lost(error):
+                        raise
+                    losses[key] = losses.get(key, 0) + 1
+                    lost = f"{key[0]} on {key[1]} seed {key[2]} was lost with its node or worker"
+                    lost += f" ({type(error).__name__})"
+                    if losses[key] <= lost_retries:
+                        # Not a failed run: it goes on from its last checkpoint wherever Ray places it now.
+                        print(f"[benchmark] {lost}: submitted again ({losses[key]}/{lost_retries})", flush=True)
+                        pending[submit(*key)] = key
+                        continue
+                    result = RunResult(key[0], key[1], suite.datasets[key[1]].dataset_id, key[2],
+                                       log_dir=str(run_dir(out, *key).resolve()))  # fmt: skip
+                    result.error = f"{lost} {losses[key]} times: {error}"[-2000:]
+                finished(result)
     if bar is not None:
         bar.close()
     in_grid = set(grid)
@@ -274,6 +321,20 @@ def run_benchmark(
     if progress:
         print((out / "table.md").read_text(), flush=True)
     return all_results
+
+
+def _check_same_budget(results: Any, suite: Any, out: Path) -> None:
+    """Refuse to continue a grid whose kept results ran under another CPU budget (or none): a table would mix them."""
+    budget = None if suite.cpu_minutes is None else 60.0 * suite.cpu_minutes
+    other = sorted(f"{r.algorithm}/{r.dataset}/seed_{r.seed}" for r in results
+                   if r.error is None and r.cpu_budget_s != budget)  # fmt: skip
+    if other:
+        have = "no CPU budget" if budget is None else f"a CPU budget of {suite.cpu_minutes:g} minutes"
+        raise ValueError(
+            f"{len(other)} result(s) under {out} ran under another budget than the {have} asked for now "
+            f"({', '.join(other[:5])}{', ...' if len(other) > 5 else ''}). Give this grid a new --out folder; "
+            "nothing was run or overwritten."
+        )
 
 
 def _check_same_data(results: Any, fingerprints: dict[str, str], out: Path) -> None:
@@ -296,11 +357,13 @@ def _check_same_data(results: Any, fingerprints: dict[str, str], out: Path) -> N
 
 
 # Within a dataset: the critics' owners first, the critics' other users last, so that those find the critic trained.
-_FIRST, _LAST = ("vadt", "vadt-start", "gadt", "gadt-start"), ("iql", "hiql")
+# By family (the name before its first "-"), so that a study's variants, vadt-... or iql-..., are placed alike.
+_FIRST, _LAST = ("vadt", "gadt"), ("iql", "hiql")
 
 
 def _schedule_order(algorithm: str) -> int:
-    return 0 if algorithm in _FIRST else 2 if algorithm in _LAST else 1
+    family = algorithm.split("-")[0]
+    return 0 if family in _FIRST else 2 if family in _LAST else 1
 
 
 def results_to_json(results: list[RunResult]) -> str:

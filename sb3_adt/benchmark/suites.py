@@ -28,6 +28,7 @@ class AlgorithmSpec:
     :param description: one line for the report
     :param peer: an outside library's implementation (``path`` is then a function of
         :mod:`sb3_adt.benchmark.peers`, run on the same data, budget and evaluation episodes)
+    :param critic_share: under a CPU budget, the share of it that the critic pretrains for (None: the suite's)
     """
 
     path: str
@@ -37,30 +38,7 @@ class AlgorithmSpec:
     uses_transformer: bool = True
     description: str = ""
     peer: bool = False
-
-
-#: The AWR screen's probes are one change each from V-ADT's defaults of when the screen began, segment starts drawn
-#: (``vadt-start``), so that their kept runs keep their meaning.
-_FROM_STARTS: dict[str, Any] = {"segment_anchor": "start"}
-#: G-ADT's defaults of when its screen ran: drawn starts and the past actions in the context.
-_GADT_SCREEN: dict[str, Any] = {"segment_anchor": "start", "context_actions": True}
-
-
-def _markov_probe(
-    description: str, kwargs: dict[str, Any] | None = None, policy_kwargs: dict[str, Any] | None = None
-) -> AlgorithmSpec:
-    """
-    V-ADT's transformer as a Markov actor with IQL's actor settings (context 1, no clock, no prompt, no dropout,
-    IQL's learning rate, no gradient clipping, batch 256), with ``kwargs`` and ``policy_kwargs`` changed on top.
-    """
-    markov = {"context_len": 1, "batch_size": 256, "learning_rate": 3e-4, "max_grad_norm": float("inf")}
-    markov_policy = {"timestep_embedding": False, "prompt": "none", "dropout": 0.0}
-    return AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs={**markov, **(kwargs or {})},
-        policy_kwargs={**markov_policy, **(policy_kwargs or {})},
-        description=description,
-    )
+    critic_share: float | None = None
 
 
 #: The algorithms by name: V-ADT, its three ablations of section 5.2, the baselines, then G-ADT and HIQL.
@@ -75,135 +53,13 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     "vadt-3tokens": AlgorithmSpec(
         "sb3_adt.vadt:VADT", policy_kwargs={"tokens_per_step": 3}, description="ablation: separate prompt token"
     ),
-    "vadt-context1": AlgorithmSpec(
-        "sb3_adt.vadt:VADT", kwargs={"context_len": 1}, description="probe: no history (context 1)"
-    ),
-    "vadt-notime": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs=_FROM_STARTS,
-        policy_kwargs={"timestep_embedding": False},
-        description="probe: no timestep embedding",
-    ),
-    "vadt-qprompt": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs={**_FROM_STARTS, "train_prompt": "q"},
-        description="probe: trained on the prompt Q(s, a)",
-    ),
-    "vadt-ends": AlgorithmSpec(
-        "sb3_adt.vadt:VADT", kwargs={"segment_anchor": "end"}, description="probe: segment ends drawn uniformly"
-    ),
-    # V-ADT's default before segment ends were: the runs made with it keep their name beside the new default's.
-    "vadt-start": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs={"segment_anchor": "start"},
-        description="V-ADT with segment starts drawn uniformly (its default in sb3_adt 0.2.0)",
-    ),
-    "vadt-notime-ends": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs={"segment_anchor": "end"},
-        policy_kwargs={"timestep_embedding": False},
-        description="probe: no timestep embedding and segment ends drawn uniformly",
-    ),
-    "vadt-selfnorm": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs={**_FROM_STARTS, "self_normalize_weights": True},
-        description="probe: AWR weights divided by their batch sum (self-normalized)",
-    ),
-    # From today's default (drawn ends), not from the screen's starts: it was first run after ends became it.
-    "vadt-b256": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs={"batch_size": 256, "learning_rate": 4e-4},
-        description="probe: batch 256 with the learning rate scaled with it (4e-4)",
-    ),
-    # The same-compute half of vadt-b256: its learning rate at today's batch of 64 (also from drawn ends).
-    "vadt-lr4e-4": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs={"learning_rate": 4e-4},
-        description="probe: 4x the learning rate (4e-4) at the batch of 64",
-    ),
-    # Every step's gradient norm is above max_grad_norm (self-normalized weights trained the same network), so the
-    # clipping, not the weights, sets each step's size (from drawn ends).
-    "vadt-noclip": AlgorithmSpec(
-        "sb3_adt.vadt:VADT",
-        kwargs={"max_grad_norm": float("inf")},
-        description="probe: no gradient clipping (max_grad_norm=inf)",
-    ),
-    "vadt-markov": _markov_probe(
-        "probe: the transformer as a Markov actor with IQL's actor settings (context 1, no clock, no prompt, no "
-        "dropout, lr 3e-4, no gradient clipping, batch 256)"
-    ),
-    # One part of the Markov transformer each, to find the one that makes it reach the expert less often than IQL's
-    # MLP actor.
-    "vadt-markov-nonorm": _markov_probe(
-        "probe: the Markov transformer without the embeddings' LayerNorm", policy_kwargs={"embedding_norm": False}
-    ),
-    "vadt-markov-nowd": _markov_probe(
-        "probe: the Markov transformer without weight decay (AdamW at 0 is Adam, as IQL's actor)",
-        policy_kwargs={"weight_decay": 0.0},
-    ),
-    "vadt-markov-lr1e-4": _markov_probe(
-        "probe: the Markov transformer at the transformer's learning rate (1e-4)", kwargs={"learning_rate": 1e-4}
-    ),
-    "vadt-markov-1layer": _markov_probe(
-        "probe: the Markov transformer with one block in place of three", policy_kwargs={"n_layers": 1}
-    ),
-    "vadt-markov-d256": _markov_probe(
-        "probe: the Markov transformer at the width of IQL's MLP (d_model 256)", policy_kwargs={"d_model": 256}
-    ),
-    # The Markov transformer's reference: IQL's MLP actor at the same batch, evaluated at the same steps (so on the
-    # same reset states).
-    "iql-b256": AlgorithmSpec(
-        "sb3_adt.iql:IQL",
-        kwargs={"batch_size": 256},
-        uses_transformer=False,
-        description="probe: IQL's actor at the batch of 256 (d3rlpy's)",
-    ),
     "dt": AlgorithmSpec(
         "sb3_adt.dt:DT", uses_critic=False, description="DT: return-to-go prompt, regression loss, no critic"
-    ),
-    "dt-ends": AlgorithmSpec(
-        "sb3_adt.dt:DT",
-        kwargs={"segment_anchor": "end"},
-        uses_critic=False,
-        description="probe: DT with segment ends drawn uniformly, as d3rlpy's DT",
     ),
     "iql": AlgorithmSpec(
         "sb3_adt.iql:IQL", uses_transformer=False, description="IQL: the embedded critic and an AWR MLP actor"
     ),
     "gadt": AlgorithmSpec("sb3_adt.gadt:GADT", description="G-ADT: subgoal prompt (goal datasets)"),
-    # G-ADT's probes of the AWR screen: one change each from its defaults of when the screen ran (drawn starts and
-    # the past actions in the context, now gadt-start); drawn ends, then the context without past actions, became
-    # the defaults after it (gadt-ends and gadt-noactions-ends are those steps spelled out).
-    "gadt-start": AlgorithmSpec(
-        "sb3_adt.gadt:GADT",
-        kwargs=_GADT_SCREEN,
-        description="G-ADT with segment starts drawn uniformly and the past actions in the context (its default "
-        "in sb3_adt 0.2.0)",
-    ),
-    "gadt-notime": AlgorithmSpec(
-        "sb3_adt.gadt:GADT",
-        kwargs=_GADT_SCREEN,
-        policy_kwargs={"timestep_embedding": False},
-        description="probe: no timestep embedding",
-    ),
-    "gadt-ends": AlgorithmSpec(
-        "sb3_adt.gadt:GADT",
-        kwargs={**_GADT_SCREEN, "segment_anchor": "end"},
-        description="G-ADT with segment ends drawn uniformly and the past actions in the context",
-    ),
-    "gadt-noactions": AlgorithmSpec(
-        "sb3_adt.gadt:GADT",
-        kwargs=_GADT_SCREEN,
-        policy_kwargs={"context_actions": False},
-        description="probe: no past actions in the context (context_actions=False)",
-    ),
-    # Today's default spelled out (drawn ends, no past actions): run before it became the default.
-    "gadt-noactions-ends": AlgorithmSpec(
-        "sb3_adt.gadt:GADT",
-        kwargs={"segment_anchor": "end"},
-        policy_kwargs={"context_actions": False},
-        description="probe: no past actions in the context and segment ends drawn uniformly",
-    ),
     "hiql": AlgorithmSpec(
         "sb3_adt.hiql:HIQL", uses_transformer=False, description="HIQL: goal value, high and low MLP policies"
     ),
@@ -372,6 +228,10 @@ class Suite:
     :param mlp: policy arguments of the MLP algorithms
     :param seeds: default number of seeds
     :param description: one line
+    :param cpu_minutes: a CPU-time budget per run (:mod:`sb3_adt.benchmark.budget`) in place of ``steps`` and
+        ``critic_steps`` (None: the step budget)
+    :param eval_fractions: under a CPU budget, the fractions of it at which each run is evaluated
+    :param critic_share: under a CPU budget, the share of it that a critic pretrains for (the rest trains the actor)
     """
 
     datasets: dict[str, DatasetSpec]
@@ -385,12 +245,16 @@ class Suite:
     mlp: dict[str, Any] = field(default_factory=dict)
     seeds: int = 1
     description: str = ""
+    cpu_minutes: float | None = None
+    eval_fractions: tuple[float, ...] = (0.125, 0.25, 0.5, 1.0)
+    critic_share: float = 0.25
 
 
 _CORE = ("vadt", "dt", "iql")
 _ABLATIONS = ("vadt-noprompt", "vadt-regression", "vadt-3tokens")
 
-#: The `cpu` suite; the `probes` suite is the same budget with a longer-trained critic.
+#: The `cpu` suite (the `cpu-time` suite is its rows under a CPU-time budget; the studies' probe suites,
+#: ``studies/probes.py``, are its budget on some of its datasets).
 _CPU = Suite(
     datasets={
         **{f"{env}-medium-replay": _cpu_mujoco(env, "medium-replay") for env in ("hopper", "walker2d", "halfcheetah")},
@@ -399,9 +263,9 @@ _CPU = Suite(
         "pointmaze-large": _cpu_pointmaze("large", 800),
         "stitch": _stitch("bench/stitch-v0", 200),
     },
-    # vadt-start, gadt-start: the rows of before segment ends became the default, kept beside the new ones; gadt-ends:
-    # G-ADT's rows of before its context dropped the past actions.
-    algorithms=_CORE + ("vadt-start",) + GOAL_ALGORITHMS + ("gadt-ends", "gadt-start") + PEER_ALGORITHMS,
+    # The rows kept from before segment ends (and G-ADT's context without past actions) became the defaults are
+    # the studies' (studies/probes.py registers them and reports them beside these).
+    algorithms=_CORE + GOAL_ALGORITHMS + PEER_ALGORITHMS,
     steps=3000,
     critic_steps=20_000,
     eval_freq=1000,
@@ -445,64 +309,22 @@ SUITES: dict[str, Suite] = {
         description="< 40 minutes on 2 cores, one seed: V-ADT, DT, IQL and the three ablations on two small tasks",
     ),
     "cpu": _CPU,
-    "probes": replace(
-        _CPU,
-        datasets={"hopper-medium-replay": _cpu_mujoco("hopper", "medium-replay")},
-        algorithms=("vadt", "vadt-context1", "vadt-noprompt", "vadt-notime", "iql"),
-        critic_steps=60_000,
-        description="about 1.5 hours on 2 cores: the cpu suite's hopper medium-replay with a 60k-step critic, for "
-        "what a longer-trained critic changes for IQL and for V-ADT with and without its history, prompt and "
-        "timestep embedding",
-    ),
-    "awr": replace(
+    "cpu-time": replace(
         _CPU,
         datasets={
-            name: _cpu_mujoco(env, level)
-            for name, (env, level) in {
-                "hopper-medium-expert": ("hopper", "medium-expert"),
-                "hopper-medium-replay": ("hopper", "medium-replay"),
-                "walker2d-medium-replay": ("walker2d", "medium-replay"),
-                "walker2d-medium-expert": ("walker2d", "medium-expert"),
-            }.items()
+            **{
+                f"{env}-{level}": _cpu_mujoco(env, level)
+                for env in ("hopper", "walker2d")
+                for level in ("medium-replay", "medium-expert")
+            },
+            "stitch": _stitch("bench/stitch-v0", 200),
+            "pointmaze-large": _cpu_pointmaze("large", 800),
         },
-        algorithms=(
-            "vadt-start",
-            "vadt-notime",
-            "vadt-ends",
-            "vadt-notime-ends",
-            "vadt-selfnorm",
-            "vadt-qprompt",
-            "vadt-b256",
-            "vadt-lr4e-4",
-            "vadt-noclip",
-        ),
-        seeds=1,
-        description="the cpu suite's budget and critics, one change at a time from V-ADT's defaults of when the "
-        "screen began (segment starts drawn, vadt-start; screened on seed 0, the baseline is the cpu suite's own "
-        "vadt-start runs): what makes the AWR transformer slow at a small budget",
-    ),
-    "awr-goal": replace(
-        _CPU,
-        datasets={
-            f"pointmaze-{maze}": _cpu_pointmaze(maze, length) for maze, length in (("medium", 600), ("large", 800))
-        },
-        # G-ADT and HIQL again: a HIQL critic trained now is not the cpu suite's to the bit (its runs are older than
-        # several changes and were made on another kind of CPU; the MuJoCo rows' IQL critics are the same), so the
-        # probes' baselines stand on the critics the probes train on.
-        algorithms=("gadt-start", "hiql", "gadt-notime", "gadt-ends", "gadt-noactions", "gadt-noactions-ends"),
-        seeds=3,
-        description="the AWR screen's questions for G-ADT at the cpu suite's budget, beside G-ADT and HIQL on the "
-        "same HIQL critics: the clock, segment ends and the context's past actions",
-    ),
-    "awr-markov": replace(
-        _CPU,
-        datasets={"hopper-medium-expert": _cpu_mujoco("hopper", "medium-expert")},
-        algorithms=tuple(name for name in ALGORITHMS if name.startswith("vadt-markov")) + ("iql-b256",),
-        steps=20_000,
-        eval_freq=5000,
-        seeds=1,
-        description="the transformer as a Markov actor at the budget of IQL's actor in d3rlpy (20k steps, batch "
-        "256) on the cpu suite's hopper medium-expert critic: does the network itself cost, and which of its parts?",
+        algorithms=("vadt", "dt", "iql", "d3rlpy-iql", "gadt", "hiql"),
+        cpu_minutes=15.0,
+        description="15 CPU-minutes per run (process CPU time: the flattening, the critic and the actor; not the "
+        "evaluations), evaluated at 1/8, 1/4, 1/2 and all of it: the cpu suite's rows, settings and architecture, "
+        "each algorithm spending the same compute as its settings say (a critic takes the first quarter)",
     ),
     "paper": Suite(
         datasets={
@@ -526,6 +348,15 @@ SUITES: dict[str, Suite] = {
         description="the paper's grid (Table 3 settings, 1M gradient steps, 5 seeds): days on a CPU, use a cluster",
     ),
 }
+# The smoke suite with 25 times its actor steps, evaluated at each quarter: a transformer run takes 5-20 s on one
+# core, long enough for the cluster test to stop a node in the middle of one (docs/guide/cluster.rst).
+SUITES["smoke-long"] = replace(
+    SUITES["smoke"],
+    steps=1000,
+    eval_freq=250,
+    description="under a minute on 2 cores: the smoke suite with 1000 actor steps, evaluated every 250, long "
+    "enough to stop a node of a Ray cluster in the middle of a run",
+)
 
 
 def algorithm_names() -> list[str]:
@@ -533,7 +364,7 @@ def algorithm_names() -> list[str]:
 
 
 def algorithm_applies(algorithm: str, dataset: DatasetSpec) -> bool:
-    """Goal algorithms (G-ADT, HIQL and their probes) run on goal datasets only; the others on every dataset."""
+    """Goal algorithms (G-ADT, HIQL and their variants) run on goal datasets only; the others on every dataset."""
     return dataset.goal or algorithm.split("-")[0] not in GOAL_ALGORITHMS
 
 

@@ -11,13 +11,19 @@ import hashlib
 import json
 import os
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sb3_adt.benchmark.suites import ALGORITHMS, DatasetSpec, Suite, import_object
+from sb3_adt.benchmark.budget import CPUBudgetCallback, CPUClock
+from sb3_adt.benchmark.suites import ALGORITHMS, AlgorithmSpec, DatasetSpec, Suite, import_object
+from sb3_adt.common.precision import cpu_model
+
+#: Under a CPU budget the clock ends the critic's pretraining and the actor's training; these only bound them.
+CRITIC_STEP_CAP, ACTOR_STEP_CAP = 10_000_000, 1_000_000_000
 
 #: The algorithm attributes that shape a pretrained critic (and G-ADT's and HIQL's high-level policy, trained with
 #: it). Two models whose values agree on all of those present, on the same data and seed, train the same critic.
@@ -52,19 +58,14 @@ class RunResult:
     dataset_fingerprint: str = ""
     #: When and on what the run was made (date, package versions, CPU model): see :func:`run_provenance`.
     provenance: dict[str, Any] = field(default_factory=dict)
-
-
-def cpu_model() -> str:
-    """The CPU's model name as ``lscpu`` prints it (speed figures differ between CPU kinds), or the platform's."""
-    import platform
-
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    #: A run of a CPU-time budget (:mod:`sb3_adt.benchmark.budget`): the budget, the CPU seconds spent at each
+    #: evaluation, how many of the budget's evaluation points each evaluation covers (the points passed while the
+    #: critic pretrained share the first evaluation after it), and the critic's CPU seconds and steps.
+    cpu_budget_s: float | None = None
+    cpu_s: list[float] = field(default_factory=list)
+    eval_points: list[int] = field(default_factory=list)
+    critic_cpu_s: float = 0.0
+    critic_steps: int | None = None
 
 
 def run_provenance() -> dict[str, Any]:
@@ -86,12 +87,37 @@ def run_provenance() -> dict[str, Any]:
         "versions": versions,
         "cpu": cpu_model(),
         "torch_threads": th.get_num_threads(),
+        **source_commit(),
     }
 
 
-def build_kwargs(suite: Suite, algorithm: str, dataset: DatasetSpec, seed: int) -> dict[str, Any]:
-    """Constructor arguments of one run: the suite's budget and architecture, the dataset's domain, the variant."""
-    spec = ALGORITHMS[algorithm]
+def source_commit() -> dict[str, Any]:
+    """
+    The git commit of the code that runs (``commit``) and whether its package files differ from it (``clean``),
+    when sb3_adt runs from a checkout: a kept result names the code that made it, and a rerun from that commit
+    reproduces it. An installed wheel has no checkout, and gives nothing.
+    """
+    import subprocess
+
+    package = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "-C", str(package), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                check=True, timeout=10).stdout.strip()  # fmt: skip
+        changed = subprocess.run(["git", "-C", str(package), "status", "--porcelain", "--untracked-files=no", "."],
+                                 capture_output=True, text=True, check=True, timeout=10).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return {}
+    return {"commit": commit, "clean": not changed}
+
+
+def build_kwargs(
+    suite: Suite, algorithm: str, dataset: DatasetSpec, seed: int, spec: AlgorithmSpec | None = None
+) -> dict[str, Any]:
+    """
+    Constructor arguments of one run: the suite's budget and architecture, the dataset's domain, the variant
+    (``spec``, by default the registered algorithm of that name).
+    """
+    spec = spec or ALGORITHMS[algorithm]
     kwargs: dict[str, Any] = {**suite.common, **dataset.settings(algorithm), **spec.kwargs, "seed": seed}
     if spec.uses_critic:
         kwargs["critic_steps"] = suite.critic_steps
@@ -122,9 +148,14 @@ def reward_scale_of(dataset: DatasetSpec, data: Any) -> float | None:
     return 1000.0 / spread if spread > 0 else 1.0
 
 
-def critic_key(model: Any, dataset_id: str, seed: int) -> str:
-    """The name of a model's pretrained critic in the cache: its critic class, the data, the seed, the settings."""
+def critic_key(model: Any, dataset_id: str, seed: int, critic_cpu_s: float | None = None) -> str:
+    """
+    The name of a model's pretrained critic in the cache: its critic class, the data, the seed, the settings, and
+    for a critic pretrained for a CPU time rather than a number of steps, that time.
+    """
     settings = {name: getattr(model, name) for name in CRITIC_ATTRIBUTES if hasattr(model, name)}
+    if critic_cpu_s is not None:
+        settings["critic_cpu_s"] = round(float(critic_cpu_s), 3)
     settings["state_keys"] = list(model.policy.state_keys)
     settings["critic"] = type(model.policy.critic).__name__
     # The data itself, not only its id: a dataset made again under the same id by another library version is
@@ -141,14 +172,26 @@ def _critic_state_keys(model: Any) -> list[str]:
     return [k for k in model.policy.state_dict() if k.startswith(prefixes)]
 
 
-def pretrain_or_load_critic(model: Any, cache_dir: str | os.PathLike, dataset_id: str, seed: int) -> bool:
+def pretrain_or_load_critic(
+    model: Any,
+    cache_dir: str | os.PathLike,
+    dataset_id: str,
+    seed: int,
+    clock: CPUClock | None = None,
+    critic_cpu_s: float | None = None,
+) -> bool:
     """
     Load the model's critic from ``cache_dir`` when a model with the same critic settings has trained it on this
     dataset and seed; otherwise pretrain it and store it there. Returns whether it came from the cache.
+
+    With a ``clock``, the critic pretrains until the clock has spent ``critic_cpu_s``, and the CPU seconds and
+    steps it took are stored beside it (``<name>.json``): a run that loads it is charged those seconds.
     """
     import torch as th
 
-    path = Path(cache_dir) / f"{critic_key(model, dataset_id, seed)}.pt"
+    timed = clock is not None and critic_cpu_s is not None
+    path = Path(cache_dir) / f"{critic_key(model, dataset_id, seed, critic_cpu_s if timed else None)}.pt"
+    spent = path.with_suffix(".json")
     path.parent.mkdir(parents=True, exist_ok=True)
     keys = _critic_state_keys(model)
     lock = path.with_suffix(".lock")
@@ -161,16 +204,26 @@ def pretrain_or_load_critic(model: Any, cache_dir: str | os.PathLike, dataset_id
         if missing:
             raise ValueError(f"The cached critic {path} lacks {sorted(missing)[:3]}; delete it to retrain it.")
         model.policy.load_state_dict({k: state[k] for k in keys}, strict=False)
+        if clock is not None and critic_cpu_s is not None:
+            record = json.loads(spent.read_text())
+            clock.charge(record["cpu_s"])
+            model.critic_steps = int(record["steps"])
         model._critic_num_timesteps = model.critic_steps
         model.critic_pretrained = True
         return True
-    # A pretraining stopped part-way (the HIQL critic takes 20-45 minutes) goes on from its last partial save.
+    # A pretraining stopped part-way (the HIQL critic takes 20-45 minutes) goes on from its last partial save; a
+    # timed one is minutes long and starts again.
     partial = path.with_suffix(".partial.pt")
     try:
-        if partial.exists():
-            _load_partial_critic(model, partial)
-        model.pretrain_critic(checkpoint=lambda m: _save_partial_critic(m, partial, keys),
-                              checkpoint_every=max(1, model.critic_steps // 20))  # fmt: skip
+        if clock is not None and critic_cpu_s is not None:
+            before, end = clock.spent(), critic_cpu_s
+            model.pretrain_critic(stop=lambda: clock.spent() >= end)
+            spent.write_text(json.dumps({"cpu_s": clock.spent() - before, "steps": int(model.critic_steps)}))
+        else:
+            if partial.exists():
+                _load_partial_critic(model, partial)
+            model.pretrain_critic(checkpoint=lambda m: _save_partial_critic(m, partial, keys),
+                                  checkpoint_every=max(1, model.critic_steps // 20))  # fmt: skip
         own = model.policy.state_dict()
         # Written under another name and renamed, so that a run interrupted while writing leaves no half file.
         th.save({k: own[k].detach().clone() for k in keys}, f"{path}.tmp")
@@ -211,21 +264,29 @@ def _load_partial_critic(model: Any, path: Path) -> None:
 
 
 def _take_lock(lock: Path) -> bool:
-    """Create ``lock`` (host and pid inside) unless a live process holds it; a dead holder's lock is taken over."""
+    """
+    Create ``lock`` (host, pid and Ray node inside) unless a live process holds it; a dead holder's lock is taken
+    over: a process of this host that no longer runs, or one on a Ray node that died (on another host).
+    """
     import socket
+
+    from sb3_adt.benchmark import cluster
 
     try:
         fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
     except FileExistsError:
         try:
-            host, pid = lock.read_text().split()
+            host, pid, *node = lock.read_text().split()
+            dead = (
+                not _alive(int(pid)) if host == socket.gethostname() else bool(node) and not cluster.node_alive(node[0])
+            )
         except (OSError, ValueError):
             return False
-        if host == socket.gethostname() and not _alive(int(pid)):
-            lock.unlink(missing_ok=True)  # left by an interrupted sitting
+        if dead:
+            lock.unlink(missing_ok=True)  # left by an interrupted sitting, or by a run lost with its node
         return False
     with os.fdopen(fd, "w") as f:
-        f.write(f"{socket.gethostname()} {os.getpid()}")
+        f.write(" ".join([socket.gethostname(), str(os.getpid()), cluster.node_info().get("node_id", "")]).strip())
     return True
 
 
@@ -251,6 +312,8 @@ def train_and_evaluate(
     threads: int = 1,
     verbose: int = 0,
     critic_dir: str | None = None,
+    charged_cpu_s: float = 0.0,
+    spec: AlgorithmSpec | None = None,
 ) -> RunResult:
     """
     Train one algorithm on one dataset with the suite's budget, evaluating every ``eval_freq`` gradient steps and
@@ -267,6 +330,15 @@ def train_and_evaluate(
     :param threads: torch threads of this run (1: steadier on shared cores, where torch's threads wait for each other)
     :param verbose: 1 prints the SB3 logger's tables
     :param critic_dir: folder of the shared critic cache (None: every run pretrains its own critic)
+    :param charged_cpu_s: CPU seconds spent for this run elsewhere (the dataset's flattening in the driver), counted
+        against a suite's CPU budget (``Suite.cpu_minutes``); a suite without one ignores it
+    :param spec: the algorithm (default: the one registered as ``algorithm``); the runner sends it, so that a
+        study's own probes, registered in the driver only, run on any worker
+
+    With a CPU budget, the run trains until its :class:`~sb3_adt.benchmark.budget.CPUClock` has spent
+    ``cpu_minutes``: the critic first, up to ``critic_share`` of the budget (the algorithm's, else the suite's),
+    then the actor; it is evaluated at the suite's ``eval_fractions`` of the budget instead of every ``eval_freq``
+    steps.
     """
     import gymnasium as gym
     import torch as th
@@ -280,19 +352,27 @@ def train_and_evaluate(
 
     th.set_num_threads(threads)
     dataset = suite.datasets[dataset_name]
-    spec = ALGORITHMS[algorithm]
+    spec = spec or ALGORITHMS[algorithm]
     result = RunResult(algorithm, dataset_name, dataset.dataset_id, seed, log_dir=out_dir,
                        dataset_fingerprint=data.fingerprint())  # fmt: skip
     start = time.time()
     os.makedirs(out_dir, exist_ok=True)
     n_eval_episodes = dataset.n_eval_episodes or suite.n_eval_episodes
-    kwargs = build_kwargs(suite, algorithm, dataset, seed)
+    kwargs = build_kwargs(suite, algorithm, dataset, seed, spec)
     scale = reward_scale_of(dataset, data)
     if scale is not None and spec.uses_critic and "reward_scale" not in spec.kwargs:
         kwargs["reward_scale"] = scale
     eval_env = Monitor(gym.make(eval_spec))
     eval_env.reset(seed=10_000 + seed)
     freq = max(1, min(suite.eval_freq, suite.steps))
+    clock = None
+    if suite.cpu_minutes is not None:
+        clock = CPUClock(60.0 * suite.cpu_minutes, suite.eval_fractions, charged_s=charged_cpu_s)
+        result.cpu_budget_s = clock.budget_s
+        critic_share = spec.critic_share if spec.critic_share is not None else suite.critic_share
+        if spec.uses_critic:
+            # The step count is only a cap: the clock ends the pretraining.
+            kwargs["critic_steps"] = CRITIC_STEP_CAP
 
     if spec.peer:
 
@@ -314,7 +394,10 @@ def train_and_evaluate(
         peer_saver = checkpoint.PeerCheckpoint(
             out_dir, key, eval_env, extra=lambda: {"elapsed_s": time.time() - start + peer_saver.elapsed_before}
         )
-        steps, returns = import_object(spec.path)(data, settings, budget, seed, evaluate, checkpoint=peer_saver)
+        # Under a CPU budget a peer keeps no checkpoint: a stopped run starts again (minutes).
+        steps, returns = import_object(spec.path)(data, settings, budget, seed, evaluate,
+                                                  checkpoint=peer_saver if clock is None else None,
+                                                  clock=clock)  # fmt: skip
         start -= peer_saver.elapsed_before
         result.resumed_at = peer_saver.resumed_at
         checkpoint.remove_checkpoint(out_dir)
@@ -323,6 +406,8 @@ def train_and_evaluate(
         cls = import_object(spec.path)
         key = {"algorithm": algorithm, "dataset_id": dataset.dataset_id, "seed": seed, "steps": suite.steps,
                "eval_freq": freq, "n_eval_episodes": n_eval_episodes, "kwargs": kwargs}  # fmt: skip
+        if clock is not None:
+            key.update(cpu_budget_s=clock.budget_s, eval_fractions=list(clock.fractions), critic_share=critic_share)
         resume = checkpoint.load_checkpoint(out_dir, key)
         # The model holds an env of its own only because SB3's callbacks require one; training never steps it.
         if resume is None:
@@ -338,33 +423,58 @@ def train_and_evaluate(
             result.critic_cached, result.critic_time_s = resume["critic_cached"], resume["critic_time_s"]
             result.diagnostics = resume["diagnostics"]
             start -= resume["elapsed_s"]
+            if clock is not None:
+                # The clock goes on from the checkpoint's seconds (which hold the first sitting's flattening).
+                clock = CPUClock(clock.budget_s, clock.fractions, charged_s=resume["cpu_spent_s"])
+                clock.evaluations = [(float(s), int(n)) for s, n in resume["cpu_evaluations"]]
+                result.critic_cpu_s, result.critic_steps = resume["critic_cpu_s"], resume["critic_steps"]
             # SB3's logger truncates its files: the logs of each sitting after the first go to a folder of their own.
             log_dir = os.path.join(out_dir, f"resumed_at_{model.num_timesteps}")
         model.set_logger(configure(log_dir, ["stdout", "csv", "json"] if verbose else ["csv", "json"]))
         if resume is None:
+            critic_cpu_s = None if clock is None else critic_share * clock.budget_s
+            before = 0.0 if clock is None else clock.spent()
             if spec.uses_critic and critic_dir is not None:
-                result.critic_cached = pretrain_or_load_critic(model, critic_dir, dataset.dataset_id, seed)
+                result.critic_cached = pretrain_or_load_critic(model, critic_dir, dataset.dataset_id, seed, clock,
+                                                               critic_cpu_s)  # fmt: skip
+            elif spec.uses_critic and clock is not None:
+                timed, end = clock, critic_share * clock.budget_s
+                model.pretrain_critic(stop=lambda: timed.spent() >= end)
             elif spec.uses_critic:
                 model.pretrain_critic()
             result.critic_time_s = time.time() - start
+            if spec.uses_critic:
+                result.critic_steps = int(model.critic_steps)
+            if clock is not None and spec.uses_critic:
+                result.critic_cpu_s = clock.spent() - before
             if spec.uses_critic and not dataset.goal:
-                result.diagnostics = critic_diagnostics(model)
+                # A measurement of the benchmark's, not training: off the clock.
+                with nullcontext() if clock is None else clock.paused():
+                    result.diagnostics = critic_diagnostics(model)
         normalize = None if refs is None else (lambda r: 100.0 * (r - refs[0]) / (refs[1] - refs[0]))
         callback = RewardFeedingEvalCallback(
-            eval_env, n_eval_episodes=n_eval_episodes, eval_freq=freq, log_path=out_dir, deterministic=True,
-            verbose=0, warn=False, normalize=normalize,
+            eval_env, n_eval_episodes=n_eval_episodes, eval_freq=freq if clock is None else 0, log_path=out_dir,
+            deterministic=True, verbose=0, warn=False, normalize=normalize,
         )  # fmt: skip
         if resume is not None:
             checkpoint.restore_eval_callback(callback, resume)
+        callbacks: list[Any] = [callback]
+        total_steps = suite.steps
+        if clock is not None:
+            callbacks.append(CPUBudgetCallback(clock, callback.evaluate_now))
+            total_steps = ACTOR_STEP_CAP
         saver = checkpoint.RunCheckpoint(
-            out_dir, callback, eval_env, key, total_steps=suite.steps,
+            out_dir, callback, eval_env, key, total_steps=total_steps,
             extra=lambda: {"critic_cached": result.critic_cached, "critic_time_s": result.critic_time_s,
                            "diagnostics": result.diagnostics, "resumed_at": result.resumed_at,
-                           "elapsed_s": time.time() - start},
+                           "elapsed_s": time.time() - start, "critic_cpu_s": result.critic_cpu_s,
+                           "critic_steps": result.critic_steps,
+                           **({} if clock is None else {"cpu_spent_s": clock.spent(), "cpu_evaluations":
+                                                        clock.evaluations})},
         )  # fmt: skip
-        model.learn(suite.steps - model.num_timesteps, callback=[callback, saver], log_interval=max(1, freq // 2),
+        model.learn(total_steps - model.num_timesteps, callback=[*callbacks, saver], log_interval=max(1, freq // 2),
                     reset_num_timesteps=resume is None)  # fmt: skip
-        if suite.steps % freq != 0:
+        if clock is None and suite.steps % freq != 0:
             callback.evaluate_now()
         sampler = getattr(model, "_segment_sampler", None)
         if sampler is not None and getattr(sampler, "weights", None) is not None:
@@ -381,6 +491,9 @@ def train_and_evaluate(
         result.mean_returns = [float(np.mean(r)) for r in callback.evaluations_results]
         returns = callback.evaluations_results
     eval_env.close()
+    if clock is not None:
+        result.cpu_s = [round(spent, 3) for spent, _ in clock.evaluations]
+        result.eval_points = [passed for _, passed in clock.evaluations]
     result.final_returns = [float(r) for r in returns[-1]]
     result.final_return = result.mean_returns[-1]
     result.wall_time_s = time.time() - start

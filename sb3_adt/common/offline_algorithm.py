@@ -21,7 +21,7 @@ from sb3_adt.common.datasets import LEGACY_STATE_KEYS, OfflineData
 from sb3_adt.common.online import OnlineFineTuning
 from sb3_adt.common.policies import HierarchicalTransformerPolicy
 from sb3_adt.common.relabel import dataset_tensors, log_loss_weights, relabel_rows
-from sb3_adt.common.samplers import SEGMENT_ANCHORS, SegmentSampler, TransitionSampler
+from sb3_adt.common.samplers import SEGMENT_ANCHORS, SEGMENT_DRAWS, SegmentSampler, TransitionSampler
 from sb3_adt.common.training_loop import WARMUP_FRACTION, OfflineTrainingLoop
 from sb3_adt.common.validation import (
     check_choice,
@@ -76,7 +76,12 @@ class OfflineAlgorithm(OnlineFineTuning, OfflineTrainingLoop):
     :param reward_shift: see ``reward_scale`` (e.g. -1 for AntMaze)
     :param segment_anchor: ``"start"`` (the original DT's sampling) or ``"end"``: whether the step drawn uniformly
         from the dataset starts or ends a training segment. Drawn starts train an episode's first ``K - 1`` steps
-        least, drawn ends its last ones (see :class:`~sb3_adt.common.samplers.SegmentSampler`)
+        least, drawn ends its last ones; ``"mixed"``: each segment one or the other at even odds (see
+        :class:`~sb3_adt.common.samplers.SegmentSampler`)
+    :param segment_sampling: ``"uniform"`` (every step alike, the paper's) or ``"weighted"``: each training segment
+        drawn in proportion to the sum of its loss weights, the weights divided by it so that the expected loss is
+        the same (:meth:`~sb3_adt.common.samplers.SegmentSampler.segment_masses`); a batch then carries the weight
+        mass evenly instead of in a few segments
     :param download: download a dataset id that is not present locally
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy on creation
@@ -92,6 +97,8 @@ class OfflineAlgorithm(OnlineFineTuning, OfflineTrainingLoop):
     _legacy_policy_kwargs: dict[str, Any] = {}
     #: The arguments of a related algorithm that this one refuses, with the reason (IQL takes no ``context_len``).
     _refused_arguments: ClassVar[dict[str, str]] = {}
+    # Zips saved before the option drew their segments uniformly.
+    segment_sampling: str = "uniform"
 
     def __new__(cls: type[SelfOfflineAlgorithm], *args: Any, **kwargs: Any) -> SelfOfflineAlgorithm:
         # Python's error for a misspelled keyword names only "__init__()" and no valid name; this one names the
@@ -115,7 +122,8 @@ class OfflineAlgorithm(OnlineFineTuning, OfflineTrainingLoop):
         critic_batch_size: int = 256,
         reward_scale: float = 1.0,
         reward_shift: float = 0.0,
-        segment_anchor: Literal["start", "end"] = "start",
+        segment_anchor: Literal["start", "end", "mixed"] = "start",
+        segment_sampling: Literal["uniform", "weighted"] = "uniform",
         download: bool = False,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -126,14 +134,13 @@ class OfflineAlgorithm(OnlineFineTuning, OfflineTrainingLoop):
     ) -> None:
         # Arguments first, so that a typo fails before a large dataset is read.
         check_training_arguments(
-            bf16=bf16, learning_rate=learning_rate, batch_size=batch_size, context_len=context_len,
+            bf16=bf16, compile=compile, learning_rate=learning_rate, batch_size=batch_size, context_len=context_len,
             warmup_steps=warmup_steps, max_grad_norm=max_grad_norm, critic_steps=critic_steps,
             critic_batch_size=critic_batch_size, reward_scale=reward_scale, reward_shift=reward_shift,
         )  # fmt: skip
         policy_class = self._get_policy_from_name(policy) if isinstance(policy, str) else policy
         check_choice("segment_anchor", segment_anchor, SEGMENT_ANCHORS)
-        if compile not in (True, False, "auto"):
-            raise ValueError(f"compile must be True, False or 'auto', got {compile!r}")
+        check_choice("segment_sampling", segment_sampling, SEGMENT_DRAWS)
         check_keywords("policy_kwargs", policy_kwargs or {}, policy_class)
         data = load_checked_data(dataset, download, context_len)
         super().__init__(
@@ -154,6 +161,7 @@ class OfflineAlgorithm(OnlineFineTuning, OfflineTrainingLoop):
         self.batch_size = batch_size
         self.context_len = context_len
         self.segment_anchor = segment_anchor
+        self.segment_sampling = segment_sampling
         self.warmup_steps = warmup_steps
         self.max_grad_norm = max_grad_norm
         self.bf16 = bf16
@@ -351,15 +359,14 @@ class OfflineAlgorithm(OnlineFineTuning, OfflineTrainingLoop):
         :param dataset: optional dataset to continue training on
         :param kwargs: see SB3's ``BaseAlgorithm.load`` (``custom_objects``, ``print_system_info``, ...)
         """
-        path, metadata = save_util.prepare_load(path, cls)
-        if save_util.saved_version(metadata) < (0, 2, 0):
+        path, found = save_util.prepare_model_load(path, cls)
+        if save_util.saved_version(found.metadata) < (0, 2, 0):
             kwargs.update(cls._legacy_attributes())
-        saved = save_util.saved_attribute_names(path)
         # A zip saved before an argument's default changed trains on (and acts) as it was trained: a zip written
         # before the argument existed was trained with its former default. Given to SB3's load, the former value is
         # in place before the policy is built, for the arguments that shape it.
         for name, former in cls._former_defaults.items():
-            if saved is not None and name not in saved and name not in kwargs:
+            if name not in found.attributes and name not in kwargs:
                 kwargs[name] = former
         try:
             model = super().load(path, env=env, device=device, **kwargs)
@@ -413,5 +420,5 @@ class OfflineAlgorithm(OnlineFineTuning, OfflineTrainingLoop):
         return SegmentSampler(
             states, actions, prompts, weights, data.timesteps, data.episode_starts, data.episode_lengths,
             self.context_len, device=self.device, seed=None if self.seed is None else self.seed + 1,
-            anchor=self.segment_anchor,
+            anchor=self.segment_anchor, draw=self.segment_sampling,
         )  # fmt: skip

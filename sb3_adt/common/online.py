@@ -1,13 +1,15 @@
 """
 Offline-to-online fine-tuning: :meth:`OnlineFineTuning.learn_online` rolls the current policy out in its env,
 keeps the completed episodes in an :class:`~sb3_adt.common.online_buffer.OnlineBuffer`, and goes on training the
-critic and the actor on a fixed mix of offline and online rows (d3rlpy's ``fit_online``, CORL's offline-to-online
-IQL). It is a base of :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`, so V-ADT, IQL and DT have it.
+critic and the actor on a mix of offline and online rows (d3rlpy's ``fit_online``, CORL's offline-to-online IQL),
+the actor's batches labeled when drawn by the critic that acts (:mod:`sb3_adt.common.online_labels`). It is a base
+of :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`, so V-ADT, IQL and DT have it.
 """
 
 from __future__ import annotations
 
 import time
+import warnings
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
@@ -24,19 +26,16 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_adt.common import callbacks, save_util
 from sb3_adt.common.context import TransformerContext
 from sb3_adt.common.datasets import OfflineData, observation_to_state
-from sb3_adt.common.evaluation import predict_takes_rewards
-from sb3_adt.common.online_buffer import MixedSampler, OnlineBuffer, carry_rng, check_buffer_memory
-from sb3_adt.common.relabel import dataset_tensors, relabel_rows
+from sb3_adt.common.online_buffer import OnlineBuffer, carry_rng, check_buffer_memory, online_count
+from sb3_adt.common.online_labels import PromptRange
+from sb3_adt.common.online_trainer import OnlineTrainer, offset_seed
+from sb3_adt.common.precision import compile_enabled, compiled
+from sb3_adt.common.relabel import dataset_tensors
 from sb3_adt.common.samplers import SegmentSampler, TransitionSampler
+from sb3_adt.common.training_loop import OfflineTrainingLoop, actor_loss
 from sb3_adt.common.validation import check_int, check_range
 
 SelfOnline = TypeVar("SelfOnline", bound="OnlineFineTuning")
-#: Offsets of the online samplers' seeds from the model's (the offline samplers use seed and seed + 1).
-_SEED_OFFSETS = {"offline_critic": 2, "online_critic": 3, "online_segments": 4}
-
-
-def _offset_seed(seed: int | None, name: str) -> int | None:
-    return None if seed is None else seed + _SEED_OFFSETS[name]
 
 
 def check_train_freq(train_freq: int | tuple[int, str]) -> tuple[int, str]:
@@ -81,7 +80,7 @@ class _Rollout:
     partial: list[list[tuple[np.ndarray, np.ndarray, np.ndarray, float]]] = field(default_factory=list)
 
 
-class OnlineFineTuning:
+class OnlineFineTuning(OfflineTrainingLoop):
     """
     ``learn_online``, ``save_replay_buffer`` and ``load_replay_buffer`` of the offline algorithms (a base class of
     :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`).
@@ -94,22 +93,14 @@ class OnlineFineTuning:
     # Critic steps taken online (the pretraining's are _critic_num_timesteps); the default is for older zips.
     _online_critic_updates: int = 0
     _online_rollout: _Rollout | None = None
-    # Declared for the type checker; set by BaseAlgorithm and OfflineAlgorithm.
-    policy: Any
-    env: VecEnv | None
-    num_timesteps: int
-    seed: int | None
-    device: th.device
-    verbose: int
+    # The samplers of the learn_online that runs (None between calls).
+    _online_trainer: OnlineTrainer | None = None
+    # Declared for the type checker; set by OfflineAlgorithm.
     critic_batch_size: int
-    _segment_sampler: Any
-    _pending_rng_state: dict | None
-    _compiled_actor_loss: Any
-    critic_pretrained: bool
-    _episode_num: int
-    start_time: float
-    ep_info_buffer: deque | None
-    ep_success_buffer: deque | None
+    context_len: int
+    segment_anchor: str
+    reward_scale: float
+    reward_shift: float
 
     # ---- the replay buffer -----------------------------------------------------------------------------------
 
@@ -133,7 +124,7 @@ class OnlineFineTuning:
         buffer = load_from_pkl(path, self.verbose)
         if not isinstance(buffer, OnlineBuffer):
             raise ValueError(f"{path!r} holds a {type(buffer).__name__}, not an sb3_adt OnlineBuffer.")
-        ours = (self.observation_space, self.action_space, self.policy.state_dim)  # type: ignore[attr-defined]
+        ours = (self.observation_space, self.action_space, self.policy.state_dim)
         if (buffer.observation_space, buffer.action_space, buffer.state_dim) != ours:
             raise ValueError(
                 f"The replay buffer in {path!r} has the spaces {buffer.observation_space}, {buffer.action_space} "
@@ -142,24 +133,27 @@ class OnlineFineTuning:
         self.replay_buffer = buffer
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "replay_buffer", "_online_rollout"]  # type: ignore[misc]
+        return [*super()._excluded_save_params(), "replay_buffer", "_online_rollout", "_online_trainer"]
 
-    # ---- relabeling --------------------------------------------------------------------------------------------
+    # ---- the online samplers -----------------------------------------------------------------------------------
 
     def _relabel_online(self, data: OfflineData, states: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """
-        Prompts and loss weights of the rows of ``data`` (the online buffer's); ``states`` and ``actions`` are those
-        rows normalized and scaled. The critic's algorithms label a row from its state and action alone; DT, whose
-        prompt is the return-to-go of the row's own episode, overrides this.
+        Stored prompts and loss weights of the rows of ``data`` (the online buffer's) for an algorithm without a
+        critic; ``states`` and ``actions`` are those rows normalized and scaled. The critic's algorithms label
+        every batch when it is drawn (:class:`~sb3_adt.common.online_labels.LabeledSegments`), so their stored
+        labels are never read: placeholders. DT, whose prompt is the return-to-go of the row's own episode,
+        overrides this.
         """
-        return relabel_rows(self._relabel, states, actions, self.device)  # type: ignore[attr-defined]
+        prompt_dim = self.policy.high_level.prompt_dim
+        return states.new_zeros(len(states), prompt_dim), states.new_ones(len(states))
 
     def _online_transition_sampler(self, data: OfflineData, old: TransitionSampler | None) -> TransitionSampler:
         states, next_states, actions = dataset_tensors(data, self.policy, self.device)
-        rewards = data.rewards * self.reward_scale + self.reward_shift  # type: ignore[attr-defined]
+        rewards = data.rewards * self.reward_scale + self.reward_shift
         sampler = TransitionSampler(
             states, actions, rewards, next_states, data.terminations.astype(np.float32), device=self.device,
-            seed=_offset_seed(self.seed, "online_critic"),
+            seed=offset_seed(self.seed, "online_critic"),
         )  # fmt: skip
         return carry_rng(sampler, old)
 
@@ -168,8 +162,8 @@ class OnlineFineTuning:
         prompts, weights = self._relabel_online(data, states, actions)
         sampler = SegmentSampler(
             states, actions, prompts, weights, data.timesteps, data.episode_starts, data.episode_lengths,
-            self.context_len, device=self.device, seed=_offset_seed(self.seed, "online_segments"),  # type: ignore[attr-defined]
-            anchor=self.segment_anchor,  # type: ignore[attr-defined]
+            self.context_len, device=self.device, seed=offset_seed(self.seed, "online_segments"),
+            anchor=self.segment_anchor,
         )  # fmt: skip
         return carry_rng(sampler, old)
 
@@ -190,7 +184,8 @@ class OnlineFineTuning:
         action_noise: ActionNoise | None = None,
         learning_starts: int = 0,
         train_freq: int | tuple[int, str] = 1,
-        relabel_interval: int = 100,
+        online_ramp: int = 1_000,
+        relabel_interval: int | None = None,
     ) -> SelfOnline:
         """
         Fine-tune in the env for ``total_timesteps`` env steps (summed over the envs of a VecEnv).
@@ -200,27 +195,30 @@ class OnlineFineTuning:
         space as SB3 adds it (the noisy action is the one the context records). Every completed episode goes into
         ``replay_buffer`` (first in first out, ``buffer_size`` steps; the offline dataset is never written). Every
         ``train_freq``, once ``learning_starts`` steps are collected, ``utd_ratio`` gradient steps per env step are
-        taken, each a critic step (V-ADT, IQL) and an actor step on batches of which ``online_fraction`` is online
-        rows and the rest offline ones. The critic sees a new episode at its next step; the actor's segments are
-        relabeled with the current critic every ``relabel_interval`` env steps.
+        taken, each a critic step (V-ADT, IQL) and an actor step on batches mixing online and offline rows: the
+        online share grows with the buffer, to ``online_fraction`` once it holds ``online_ramp`` steps. Each new
+        episode reaches the critic and the actor at their next step.
 
-        Why relabel often: the policy acts on the prompt of the critic it has now, but its actor was trained on the
-        prompts of the critic at the last relabeling. While the critic trains on online data its values move (they
-        rise where the online episodes gather), so between relabelings the prompt at acting time drifts beyond the
-        prompts the actor was trained on, and the episodes it collects then teach that drift on. Relabeling every
-        1,000 env steps broke V-ADT's stitch policy this way, and every 100 kept it (the measurement is in
-        RESULTS.md, "Offline-to-online"); a relabeling costs a forward pass of the critic over every row.
+        One critic for acting and for learning: the prompts and AWR weights of every actor batch are computed when
+        it is drawn, from the critic that acts (V-ADT's prompt V(s) and its weight exp(beta (Q - V)); IQL's weight),
+        for the batch's rows only. The actor never trains on the labels of an older critic than the one whose
+        prompts it acts on, at any ``utd_ratio`` and number of envs (the measurement that chose this, and what it
+        replaced, are on the docs page "Fine-tuning online"). The range of the prompts the actor trained on is kept,
+        and the share of acting prompts outside it is logged (``online/prompt_outside_share``). The dataset's
+        segments are drawn uniformly here whatever ``segment_sampling`` says (weighted draws would need the weight
+        mass of every segment under the critic that acts, a pass over the dataset at every critic update).
 
         ``num_timesteps`` counts env steps here (SB3's online meaning), as do callbacks, the progress bar,
-        ``learning_starts`` and the learning-rate schedule's progress; ``_n_updates`` goes on counting actor steps.
-        Unlike SB3, the steps before ``learning_starts`` are the policy's, not uniform random actions: the policy
-        is pretrained, and exploring is the job of ``action_noise``.
+        ``learning_starts`` and the learning-rate schedule's progress; ``_n_updates`` goes on counting actor steps,
+        and the warm-up with it. Unlike SB3, the steps before ``learning_starts`` are the policy's, not uniform
+        random actions: the policy is pretrained, and exploring is the job of ``action_noise``. With ``compile``
+        on (or ``"auto"`` and enough updates ahead), the actor's loss and the critic's run compiled, as in ``learn``.
 
         Saving: ``save`` holds the weights, optimizers, counters and random state, and ``save_replay_buffer`` the
         online episodes; both load back exactly, and a run loaded and continued in a new env equals the saved run
         continued in the same new env (the weights, the optimizers and the buffer to the last bit). An env's state
         cannot be saved, so the episodes in progress at the save are dropped and the new env starts new episodes,
-        as the uninterrupted run does when it is given a new env. Each call ends with the actor's segments
+        as the uninterrupted run does when it is given a new env. Each call ends with the dataset's segments
         relabeled by the final critic, as a loaded model's are; numpy's global generator, which SB3's action noise
         draws from, is saved and resumed with torch's.
 
@@ -233,13 +231,17 @@ class OnlineFineTuning:
         :param reset_num_timesteps: whether to reset ``num_timesteps`` and start new episodes
         :param progress_bar: display a progress bar over the env steps, using tqdm and rich
         :param utd_ratio: gradient steps per env step (the update-to-data ratio); fractions accumulate
-        :param online_fraction: the share of every batch drawn from the online buffer once it holds an episode
+        :param online_fraction: the share of every batch drawn from the online buffer once it holds
+            ``online_ramp`` steps
         :param buffer_size: the most steps the online buffer holds
         :param action_noise: SB3 action noise added to the actions (exploration), None for none
         :param learning_starts: env steps collected before the first gradient step
         :param train_freq: train every this many env steps, or ``(n, "episode")`` every n episodes (SB3's)
-        :param relabel_interval: env steps between two relabelings of the actor's segments with the critic (with
-            ``utd_ratio`` it bounds the critic steps between the prompts the actor trains on and those it acts on)
+        :param online_ramp: the buffer's steps at which the online share reaches ``online_fraction``; below, it is
+            ``online_fraction * steps / online_ramp`` (at most ``buffer_size``; 0: ``online_fraction`` from the
+            first episode on, the mix of earlier versions)
+        :param relabel_interval: removed: the actor's batches are labeled when drawn, by the critic that acts, so
+            there is no relabeling to schedule. Passing it warns and changes nothing
         :return: the model
         """
         if self.online_refusal is not None:
@@ -251,14 +253,22 @@ class OnlineFineTuning:
         check_range("online_fraction", online_fraction, 0.0, 1.0)
         check_int("buffer_size", buffer_size, 1)
         check_int("learning_starts", learning_starts, 0)
-        check_int("relabel_interval", relabel_interval, 1)
+        check_int("online_ramp", online_ramp, 0)
         check_int("log_interval", log_interval, 1)
+        if relabel_interval is not None:
+            warnings.warn(
+                "learn_online(relabel_interval=...) is deprecated and ignored: the actor's batches are now labeled "
+                "when they are drawn, by the critic that acts, so there is no relabeling to schedule. Drop the "
+                "argument.",
+                FutureWarning,
+                stacklevel=2,
+            )
         frequency, unit = check_train_freq(train_freq)
         if action_noise is not None and not isinstance(action_noise, ActionNoise):
             raise TypeError(f"action_noise must be an SB3 ActionNoise, got {type(action_noise).__name__}")
-        data = self._require_data()  # type: ignore[attr-defined]
+        self._require_data()
         if env is not None:
-            self.set_env(maybe_make_env(env, self.verbose))  # type: ignore[attr-defined]  # refuses VecNormalize and other spaces
+            self.set_env(maybe_make_env(env, self.verbose))  # refuses VecNormalize and other spaces
         if self.env is None:
             raise ValueError(
                 f"learn_online needs an env: pass env=... or build the model with env=... ({type(self).__name__})."
@@ -266,8 +276,7 @@ class OnlineFineTuning:
         if self.replay_buffer is None:
             state_dim, action_dim = self.policy.state_dim, self.policy.action_dim
             check_buffer_memory(buffer_size, state_dim, action_dim)
-            space = self.observation_space  # type: ignore[attr-defined]
-            self.replay_buffer = OnlineBuffer(buffer_size, space, self.action_space, state_dim)  # type: ignore[attr-defined]
+            self.replay_buffer = OnlineBuffer(buffer_size, self.observation_space, self.action_space, state_dim)
         elif self.replay_buffer.buffer_size != buffer_size:
             raise ValueError(
                 f"The model's replay buffer holds buffer_size={self.replay_buffer.buffer_size:,} steps, not "
@@ -285,32 +294,52 @@ class OnlineFineTuning:
             self.ep_info_buffer = deque(maxlen=100)
             self.ep_success_buffer = deque(maxlen=100)
         if not self.critic_pretrained:
-            self.pretrain_critic(progress_bar)  # type: ignore[attr-defined]
+            self.pretrain_critic(progress_bar)
         resumed, self._pending_rng_state = self._pending_rng_state, None
         if resumed is not None:
             save_util.restore_torch_rng_state(resumed, self.device)
             if resumed.get("numpy") is not None:  # older zips lack it
                 save_util.restore_numpy_rng_state(resumed["numpy"])
         if self._segment_sampler is None:
-            self._segment_sampler = self._make_segment_sampler()  # type: ignore[attr-defined]
+            self._segment_sampler = self._make_segment_sampler()
             if resumed is not None and resumed.get("segment_sampler") is not None:
                 self._segment_sampler.set_rng_state(resumed["segment_sampler"])
         rollout = self._online_rollout
         if reset_num_timesteps or rollout is None or rollout.env is not self.env:
             rollout = self._online_rollout = self._reset_rollout(self.env)
-        self._compiled_actor_loss = None
-        trainer = _Trainer(self, data, online_fraction)
+        trainer = self._online_trainer = OnlineTrainer(self, online_fraction, min(online_ramp, buffer_size))
+        run_compiled = self._start_compiled(utd_ratio * (total_timesteps - self.num_timesteps))
         try:
             self._fine_tune(cb, rollout, trainer, total_timesteps, log_interval, utd_ratio, action_noise,
-                            learning_starts, frequency, unit, relabel_interval)  # fmt: skip
-            if trainer.has_critic:
-                # The model ends labeled by the critic it ends with, as a loaded model is: the prompts it acts on
-                # are those its actor goes on training on, and a saved run resumes exactly.
-                trainer.relabel(online=False)
+                            learning_starts, frequency, unit)  # fmt: skip
         finally:
-            # Offline training goes on from the offline part of the mix (relabeled by the fine-tuned critic).
-            self._segment_sampler = trainer.segments.offline
+            self._online_trainer = None
+            self._compiled_actor_loss = None
+            if run_compiled:
+                self._compile_critic(False)
+            if trainer.has_critic:
+                # Offline training (and a save) goes on from the dataset's segments labeled by the critic the
+                # run ends with, as a loaded model's are.
+                self._segment_sampler = carry_rng(self._make_segment_sampler(), trainer.segments.offline)
         return self
+
+    def _start_compiled(self, updates: float) -> bool:
+        """Compile the actor's loss and the critic's losses for a run of ``updates`` steps where ``compile`` says."""
+        run_compiled = compile_enabled(self.compile, int(updates))
+        self._compiled_actor_loss = compiled(actor_loss) if run_compiled else None
+        if run_compiled:
+            self._compile_critic(True)
+        if self.compile == "auto":
+            self.logger.log(
+                f"compile='auto': the {int(updates):,} online updates "
+                f"{'run compiled' if run_compiled else 'run eagerly (too few for the compile to pay)'}"
+            )
+        return run_compiled
+
+    def _compile_critic(self, enabled: bool) -> None:
+        set_compiled = getattr(self.policy.critic, "set_compiled", None)  # the IQL critic has it
+        if set_compiled is not None:
+            set_compiled(enabled)
 
     def _reset_rollout(self, env: VecEnv) -> _Rollout:
         n = env.num_envs
@@ -323,7 +352,7 @@ class OnlineFineTuning:
         self,
         callback: BaseCallback,
         rollout: _Rollout,
-        trainer: _Trainer,
+        trainer: OnlineTrainer,
         total_timesteps: int,
         log_interval: int,
         utd_ratio: float,
@@ -331,18 +360,17 @@ class OnlineFineTuning:
         learning_starts: int,
         frequency: int,
         unit: str,
-        relabel_interval: int,
     ) -> None:
         self.start_time = time.time_ns()
         callback.on_training_start(locals(), globals())
         logs: dict[str, Any] = {}
-        owed, last_relabel = 0.0, self.num_timesteps
+        owed = 0.0
         going = True
         while going and self.num_timesteps < total_timesteps:
             callback.on_rollout_start()
             steps = episodes = 0
             while (steps if unit == "step" else episodes) < frequency and self.num_timesteps < total_timesteps:
-                done = self._env_step(rollout, action_noise)
+                done = self._env_step(rollout, action_noise, trainer.prompt_range)
                 steps += 1
                 episodes += int(done.sum())
                 callback.update_locals(locals())
@@ -350,35 +378,36 @@ class OnlineFineTuning:
                     going = False
                     break
                 if done.any() and self._episode_num % log_interval < int(done.sum()):
-                    self._dump_online_logs(logs)
+                    self._dump_online_logs(logs, trainer.prompt_range)
             callback.on_rollout_end()
             if not going or self.num_timesteps <= learning_starts:
                 continue
-            if self.num_timesteps - last_relabel >= relabel_interval:
-                trainer.relabel()
-                last_relabel = self.num_timesteps
             owed += utd_ratio * steps * rollout.env.num_envs
             n_updates, owed = int(owed), owed - int(owed)
-            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)  # type: ignore[attr-defined]
+            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
             for _ in range(n_updates):
                 logs = trainer.update()
         callback.on_training_end()
 
-    def _env_step(self, rollout: _Rollout, action_noise: ActionNoise | None) -> np.ndarray:
+    def _env_step(self, rollout: _Rollout, action_noise: ActionNoise | None, prompt_range: PromptRange) -> np.ndarray:
         """One step of every env; completed episodes go into the buffer. Returns the envs whose episode ended."""
         env, n = rollout.env, rollout.env.num_envs
-        extra = {"rewards": rollout.rewards} if predict_takes_rewards(self) else {}
-        actions, context = self.predict(  # type: ignore[attr-defined]
+        # The policy's predict is the model's (DT's adds only a warning when no rewards are given).
+        actions, context = self.policy.predict(
             rollout.observations, state=rollout.context, episode_start=rollout.episode_starts, deterministic=True,
-            **extra,
+            rewards=rollout.rewards,
         )  # fmt: skip
         actions = np.asarray(actions).reshape(n, -1)
+        if isinstance(context, TransformerContext):
+            acting = context.window[np.arange(n), context.lengths - 1, : self.policy.high_level.prompt_dim]
+            prompt_range.check(acting.float().cpu().numpy())
         if action_noise is not None:
             scaled = np.clip(self.policy.scale_action(actions) + action_noise(), -1.0, 1.0)
             actions = self.policy.unscale_action(scaled)
             context = with_taken_actions(context, scaled)
         states = observation_to_state(rollout.observations, 1, self.policy.state_keys)
-        new_observations, rewards, dones, infos = env.step(actions.reshape(n, *self.action_space.shape))  # type: ignore[attr-defined]
+        new_observations, rewards, dones, infos = env.step(actions.reshape((n, *(self.action_space.shape or ()))))
+        assert not isinstance(new_observations, tuple), "check_spaces refuses tuple observation spaces"
         rewards = np.asarray(rewards, dtype=np.float32)
         bad = np.flatnonzero(~np.isfinite(rewards))
         if len(bad):
@@ -389,12 +418,12 @@ class OnlineFineTuning:
                 "that step was stored or trained on: find what makes the env return it, or clip its rewards."
             )
         self.num_timesteps += n
-        next_states = observation_to_state(new_observations, 1, self.policy.state_keys).copy()  # type: ignore[arg-type]
+        next_states = observation_to_state(new_observations, 1, self.policy.state_keys).copy()
         for done in np.flatnonzero(dones):
             terminal = infos[done].get("terminal_observation")
             if terminal is not None:
                 next_states[done] = observation_to_state(terminal, 0, self.policy.state_keys).reshape(-1)
-        self._update_info_buffer(infos, dones)  # type: ignore[attr-defined]
+        self._update_info_buffer(infos, dones)
         for i in range(n):
             rollout.partial[i].append((states[i], next_states[i], actions[i].astype(np.float32), float(rewards[i])))
             if dones[i]:
@@ -421,71 +450,29 @@ class OnlineFineTuning:
             states, next_states, actions, rewards.astype(np.float32), ends & (not truncated), ends & truncated
         )
 
-    def _dump_online_logs(self, logs: dict[str, Any]) -> None:
+    def _dump_online_logs(self, logs: dict[str, Any], prompt_range: PromptRange) -> None:
         assert self.replay_buffer is not None
-        self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")  # type: ignore[attr-defined]
+        self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")
         if self.ep_info_buffer:
-            self.logger.record("rollout/ep_rew_mean", float(np.mean([e["r"] for e in self.ep_info_buffer])))  # type: ignore[attr-defined]
-            self.logger.record("rollout/ep_len_mean", float(np.mean([e["l"] for e in self.ep_info_buffer])))  # type: ignore[attr-defined]
+            self.logger.record("rollout/ep_rew_mean", float(np.mean([e["r"] for e in self.ep_info_buffer])))
+            self.logger.record("rollout/ep_len_mean", float(np.mean([e["l"] for e in self.ep_info_buffer])))
         if self.ep_success_buffer:
-            self.logger.record("rollout/success_rate", float(np.mean(self.ep_success_buffer)))  # type: ignore[attr-defined]
-        self.logger.record("online/buffer_steps", self.replay_buffer.size)  # type: ignore[attr-defined]
-        self.logger.record("online/critic_updates", self._online_critic_updates)  # type: ignore[attr-defined]
+            self.logger.record("rollout/success_rate", float(np.mean(self.ep_success_buffer)))
+        self.logger.record("online/buffer_steps", self.replay_buffer.size)
+        self.logger.record("online/critic_updates", self._online_critic_updates)
+        segments = self._online_trainer.segments if self._online_trainer is not None else None
+        if segments is not None:
+            n_online = online_count(self.batch_size, segments.online_fraction, segments.online_rows, segments.ramp)
+            self.logger.record("online/online_share", n_online / self.batch_size)
+        if prompt_range.checked:
+            # The share of acting prompts outside the range the actor was trained on, and how far the farthest is.
+            self.logger.record("online/prompt_outside_share", prompt_range.outside / prompt_range.checked)
+            self.logger.record("online/prompt_largest_excess", prompt_range.largest_excess)
+            if prompt_range.outside and self.verbose >= 1:
+                print(
+                    f"{prompt_range.outside} of the last {prompt_range.checked} acting prompts left the range the "
+                    f"actor was trained on ({prompt_range.low.round(3).tolist()} to "
+                    f"{prompt_range.high.round(3).tolist()}), by up to {prompt_range.largest_excess:.3g}"
+                )
+            prompt_range.reset_counts()
         callbacks.dump_logs(self, logs)
-
-
-class _Trainer:
-    """
-    The samplers of one ``learn_online`` and its gradient step. The critic's sampler is rebuilt before any step
-    that follows a new episode (a copy of the buffer's rows, no forward pass); the actor's is rebuilt by
-    :meth:`relabel` only.
-    """
-
-    def __init__(self, model: Any, data: OfflineData, online_fraction: float) -> None:
-        self.model, self.data, self.online_fraction = model, data, online_fraction
-        self.has_critic = getattr(model.policy, "critic", None) is not None
-        self.critic_samples: MixedSampler | None = None
-        if self.has_critic:
-            offline = model._make_transition_sampler()
-            # Not the pretraining's stream again: the same seed would redraw its first batches.
-            offline.rng = np.random.default_rng(_offset_seed(model.seed, "offline_critic"))
-            self.critic_samples = MixedSampler(offline, None, online_fraction)
-        self.segments = MixedSampler(model._segment_sampler, None, online_fraction)
-        self._critic_seen = -1
-        self.relabel(offline=False)  # the offline segments were just labeled by the current critic
-
-    def relabel(self, offline: bool = True, online: bool = True) -> None:
-        """
-        Relabel the actor's segments, offline and online, with the current critic (DT's offline prompts never
-        change, so only its online part is rebuilt).
-
-        Why at an interval and not at every step: a relabeling is a forward pass of the critic over every offline
-        and online row, which costs as much as hundreds of gradient steps on a large dataset, while the critic's
-        values move little between two steps (its target Q moves at the polyak rate); the interval bounds that
-        cost to a fixed share of training's, and new episodes reach the actor within it.
-        """
-        model, buffer = self.model, self.model.replay_buffer
-        if self.has_critic and offline:
-            self.segments.offline = carry_rng(model._make_segment_sampler(), self.segments.offline)
-            model._segment_sampler = self.segments.offline
-        if online and buffer is not None and buffer.n_episodes:
-            self.segments.online = model._online_segment_sampler(buffer.as_data(), self.segments.online)
-
-    def update(self) -> dict[str, Any]:
-        """One critic step (when there is a critic) and one actor step on the mixed batches; their logs."""
-        model, buffer = self.model, self.model.replay_buffer
-        logs: dict[str, Any] = {}
-        if self.critic_samples is not None:
-            if buffer is not None and buffer.n_episodes and buffer.n_added != self._critic_seen:
-                old = self.critic_samples.online
-                self.critic_samples.online = model._online_transition_sampler(buffer.as_data(), old)
-                self._critic_seen = buffer.n_added
-            logs.update({f"critic_{k}": v for k, v in model._critic_update(self.critic_samples).items()})
-            model._online_critic_updates += 1
-        model._segment_sampler = self.segments
-        try:
-            logs.update(model.train_step())
-        finally:
-            # Between steps (a checkpoint's save, a later offline learn) the model's sampler is the offline one.
-            model._segment_sampler = self.segments.offline
-        return logs

@@ -3,7 +3,8 @@ The replay buffer of offline-to-online fine-tuning (:mod:`sb3_adt.common.online`
 first in first out, and the samplers that mix its rows with the offline dataset's in a fixed ratio.
 
 The buffer never holds the offline dataset: the dataset stays in its own arrays, which nothing here writes, and a
-batch takes ``round(online_fraction * batch_size)`` rows from the buffer and the rest from the dataset.
+batch takes :func:`online_count` rows from the buffer (a share that ramps up to ``online_fraction`` as the buffer
+fills) and the rest from the dataset.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_adt.common.datasets import OfflineData
-from sb3_adt.common.samplers import SegmentBatch, SegmentSampler, TransitionBatch, TransitionSampler
+from sb3_adt.common.samplers import SegmentSampler, TransitionSampler
 
 #: Copies of a row that training holds besides the buffer's own (the flat copy a sampler is built from, and the
 #: sampler's tensors for the critic and for the actor), for the memory estimate of :func:`check_buffer_memory`.
@@ -192,9 +193,21 @@ class OnlineBuffer:
         )
 
 
-def online_count(batch_size: int, online_fraction: float, has_online: bool) -> int:
-    """Rows of a batch drawn from the online buffer: ``round(online_fraction * batch_size)``, 0 while it is empty."""
-    return int(round(online_fraction * batch_size)) if has_online else 0
+def online_count(batch_size: int, online_fraction: float, online_rows: int, ramp: int = 0) -> int:
+    """
+    Rows of a batch drawn from the online buffer: ``round(share * batch_size)``, where the share grows with the
+    buffer's rows, ``online_fraction * min(1, online_rows / ramp)`` (``online_fraction`` at once for ``ramp=0``),
+    and is 0 while the buffer is empty.
+
+    :param batch_size: rows of the batch
+    :param online_fraction: the share once the buffer holds ``ramp`` rows
+    :param online_rows: the rows the buffer holds
+    :param ramp: the rows at which the share reaches ``online_fraction``
+    """
+    if online_rows <= 0:
+        return 0
+    share = online_fraction if ramp <= 0 else online_fraction * min(1.0, online_rows / ramp)
+    return int(round(share * batch_size))
 
 
 def _cat(parts: list[th.Tensor | np.ndarray]) -> Any:
@@ -205,8 +218,12 @@ def _cat(parts: list[th.Tensor | np.ndarray]) -> Any:
 
 class MixedSampler:
     """
-    Batches of ``round(online_fraction * n)`` rows of ``online`` and the rest of ``offline`` (all of ``offline``
-    while ``online`` is None), concatenated field by field; each sampler keeps its own generator.
+    Batches of :func:`online_count` rows of ``online`` and the rest of ``offline`` (all of ``offline`` while
+    ``online`` is None), concatenated field by field; each sampler keeps its own generator.
+
+    Why a ramp: at a fixed share, the first one or two online episodes would make half of every batch at the start
+    of fine-tuning, each of their rows drawn hundreds of times more often than a row of the dataset. Growing the
+    share with the buffer's rows (``ramp``) keeps a row's weight bounded while the buffer fills.
 
     The random state it reports, and takes, is the offline sampler's, so that a model saved during online training
     stays one that offline ``learn`` resumes (the online samplers' draws are not saved: see
@@ -214,14 +231,20 @@ class MixedSampler:
 
     :param offline: the sampler of the offline dataset (a TransitionSampler or a SegmentSampler)
     :param online: the same kind of sampler over the online buffer, or None
-    :param online_fraction: the share of every batch drawn from ``online``
+    :param online_fraction: the share of every batch drawn from ``online`` once it holds ``ramp`` rows
+    :param ramp: the rows of ``online`` at which its share reaches ``online_fraction`` (0: at once)
     """
 
-    def __init__(self, offline: Any, online: Any | None, online_fraction: float) -> None:
-        self.offline, self.online, self.online_fraction = offline, online, online_fraction
+    def __init__(self, offline: Any, online: Any | None, online_fraction: float, ramp: int = 0) -> None:
+        self.offline, self.online, self.online_fraction, self.ramp = offline, online, online_fraction, ramp
 
-    def sample(self, batch_size: int) -> TransitionBatch | SegmentBatch:
-        n_online = online_count(batch_size, self.online_fraction, self.online is not None)
+    @property
+    def online_rows(self) -> int:
+        """The rows of the online sampler (0 while there is none)."""
+        return 0 if self.online is None else len(self.online.states)
+
+    def sample(self, batch_size: int) -> Any:
+        n_online = online_count(batch_size, self.online_fraction, self.online_rows, self.ramp)
         if n_online == 0 or self.online is None:
             return self.offline.sample(batch_size)
         if n_online == batch_size:

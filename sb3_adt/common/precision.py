@@ -29,6 +29,39 @@ COMPILE_AUTO_MIN_STEPS = 100_000
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+#: The CPU units that run bf16 matrix products natively, by the helper of ``torch.cpu`` that detects each (private
+#: helpers of torch >= 2.3: without them bf16 is taken as emulated).
+_CPU_BF16_UNITS = {"_is_amx_tile_supported": "AMX", "_is_avx512_bf16_supported": "AVX-512 BF16"}
+
+
+def cpu_bf16_units() -> list[str]:
+    """This CPU's units that run bf16 natively, as torch detects them: ``"AMX"``, ``"AVX-512 BF16"``, both or none."""
+    return [label for name, label in _CPU_BF16_UNITS.items() if getattr(th.cpu, name, lambda: False)()]
+
+
+def cpu_model() -> str:
+    """
+    This machine's CPU: its model name with its family and model numbers, which tell apart the generations that share
+    a name (``"AMD EPYC (family 26 model 2)"``, as ``lscpu`` gives them), since speed figures differ between them.
+    Read from ``/proc/cpuinfo``; elsewhere the platform's processor name.
+    """
+    import platform
+    from pathlib import Path
+
+    fields: dict[str, str] = {}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, sep, value = (part.strip() for part in line.partition(":"))
+            if sep and key in ("model name", "cpu family", "model"):
+                fields.setdefault(key, value)  # the first processor's
+    except OSError:
+        pass
+    name = fields.get("model name") or platform.processor() or platform.machine() or "unknown"
+    if "cpu family" in fields and "model" in fields:
+        return f"{name} (family {fields['cpu family']} model {fields['model']})"
+    return name
+
+
 def bf16_is_fast(device: th.device | str) -> bool:
     """
     Whether bfloat16 matmuls run natively on ``device``: a CUDA device that supports bf16, or a CPU with AMX or
@@ -37,11 +70,7 @@ def bf16_is_fast(device: th.device | str) -> bool:
     device = th.device(device)
     if device.type == "cuda":
         return th.cuda.is_available() and th.cuda.is_bf16_supported()
-    if device.type == "cpu":
-        # Private helpers of torch.cpu (torch >= 2.3); without them, assume emulated bf16.
-        checks = (getattr(th.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
-        return any(check is not None and check() for check in checks)
-    return False
+    return device.type == "cpu" and bool(cpu_bf16_units())
 
 
 def bf16_choice(device: th.device | str) -> tuple[bool, str]:
@@ -53,11 +82,7 @@ def bf16_choice(device: th.device | str) -> tuple[bool, str]:
     device = th.device(device)
     fast = bf16_is_fast(device)
     if device.type == "cpu":
-        units = [
-            label
-            for name, label in (("_is_amx_tile_supported", "AMX"), ("_is_avx512_bf16_supported", "AVX-512 BF16"))
-            if getattr(th.cpu, name, lambda: False)()
-        ]
+        units = cpu_bf16_units()
         why = f"this CPU has {' and '.join(units)}" if units else "this CPU has neither AMX nor AVX-512 BF16"
     else:
         why = f"{device.type} device {'with' if fast else 'without'} native bf16"

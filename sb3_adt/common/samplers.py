@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple, cast
+from typing import NamedTuple, Protocol, cast
 
 import numpy as np
 import torch as th
@@ -10,7 +10,8 @@ import torch as th
 from sb3_adt.common.validation import check_choice, check_int
 
 #: What the uniformly drawn step of a segment is (see :class:`SegmentSampler`).
-SEGMENT_ANCHORS = ("start", "end")
+SEGMENT_ANCHORS = ("start", "end", "mixed")
+SEGMENT_DRAWS = ("uniform", "weighted")
 
 
 class TransitionBatch(NamedTuple):
@@ -31,6 +32,18 @@ class SegmentBatch(NamedTuple):
     timesteps: th.Tensor  # (B, K) long
     masks: th.Tensor  # (B, K)
     indices: np.ndarray  # (B, K) dataset rows (padding points at the episode's last row)
+
+
+class SegmentSource(Protocol):
+    """What the transformer's step draws its batches from (a SegmentSampler, or a mix of them)."""
+
+    def sample(self, batch_size: int) -> SegmentBatch: ...
+
+
+class TransitionSource(Protocol):
+    """What a critic's step draws its transitions from (a TransitionSampler, or a mix of them)."""
+
+    def sample(self, batch_size: int) -> TransitionBatch: ...
 
 
 class _SamplerRng:
@@ -110,7 +123,12 @@ class SegmentSampler(_SamplerRng):
     :param context_len: K, the number of timesteps per segment
     :param device: torch device of the batches
     :param seed: seed of the sampler's own generator
-    :param anchor: ``"start"`` or ``"end"``: whether the uniformly drawn step starts or ends its segment
+    :param anchor: ``"start"`` or ``"end"``: whether the drawn step starts or ends its segment; ``"mixed"``: each
+        segment one or the other at even odds, so that an episode's first and last steps are both trained (half as
+        much as its middle steps)
+    :param draw: ``"uniform"`` (every step alike) or ``"weighted"``: each segment drawn in proportion to its weight
+        mass (the sum of its steps' loss weights), its weights then divided by that mass over the mean mass, so that
+        the expected loss is the uniform draw's (importance sampling; see :meth:`segment_masses`)
     """
 
     def __init__(
@@ -126,9 +144,11 @@ class SegmentSampler(_SamplerRng):
         device: th.device | str = "cpu",
         seed: int | None = None,
         anchor: str = "start",
+        draw: str = "uniform",
     ) -> None:
         check_choice("anchor", anchor, SEGMENT_ANCHORS)
-        self.anchor = anchor
+        check_choice("draw", draw, SEGMENT_DRAWS)
+        self.anchor, self.draw = anchor, draw
         to = lambda x: th.as_tensor(np.asarray(x, dtype=np.float32), device=device)  # noqa: E731
         self.states, self.actions, self.prompts, self.weights = to(states), to(actions), to(prompts), to(weights)
         self.timesteps = th.as_tensor(np.asarray(timesteps, dtype=np.int64), device=device)
@@ -142,15 +162,63 @@ class SegmentSampler(_SamplerRng):
         self.device = device
         self.rng = np.random.default_rng(seed)
         self._offsets = np.arange(context_len, dtype=np.int64)
+        if draw == "weighted":
+            masses = self.segment_masses()
+            self._row_cdf = np.cumsum(masses)
+            self._row_cdf /= self._row_cdf[-1]
+            self._episode_of_row = np.repeat(np.arange(len(self.episode_lengths)), self.episode_lengths)
+            # q(c) / p(c) of the drawn segment c: the uniform draw's probability over the weighted one's.
+            self._correction = th.as_tensor(masses.mean() / np.maximum(masses, 1e-12), dtype=th.float32,
+                                            device=device)  # fmt: skip
+
+    def _kinds(self) -> list[bool]:
+        """The anchors a segment can have, as "the drawn step starts it": one, or both for ``"mixed"``."""
+        return {"start": [True], "end": [False], "mixed": [True, False]}[self.anchor]
+
+    def segment_masses(self) -> np.ndarray:
+        """
+        The weight mass ``W(c)`` of every segment the sampler can draw, (N,) or, for ``anchor="mixed"``, (2N,) with
+        the segments each row starts before those it ends: the sum of the loss weights of its real steps. A uniform
+        draw takes each with probability ``q(c) = 1 / len(W)`` and its loss is ``sum_k w_k l_k``; drawing it with
+        ``p(c) = W(c) / sum W`` and multiplying its weights by ``q(c) / p(c) = mean(W) / W(c)`` leaves the
+        expected loss the same, and each drawn segment's weights then sum to ``mean(W)``: a batch carries the
+        weight mass evenly, where a uniform one has most of it in a few segments. The corrected weights are at
+        most ``mean(W)``, whatever the weights, so no draw explodes.
+        """
+        weights = self.weights.detach().cpu().double().numpy()
+        prefix = np.concatenate([[0.0], np.cumsum(weights)])
+        episode = np.repeat(np.arange(len(self.episode_lengths)), self.episode_lengths)
+        first = self.episode_starts[episode]
+        drawn = np.arange(len(weights)) - first
+        masses = []
+        for is_start in self._kinds():
+            starts, ends = self._bounds(drawn, self.episode_lengths[episode], np.full(len(weights), is_start))
+            masses.append(prefix[first + ends + 1] - prefix[first + starts])
+        return np.concatenate(masses)
+
+    def _bounds(self, drawn: np.ndarray, lengths: np.ndarray, is_start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The first and last real step (within the episode) of the segments the drawn steps start or end."""
+        starts = np.where(is_start, drawn, np.maximum(drawn - self.context_len + 1, 0))
+        ends = np.where(is_start, np.minimum(drawn + self.context_len, lengths) - 1, drawn)
+        return starts, ends
 
     def sample(self, batch_size: int) -> SegmentBatch:
-        episodes = self._episode_cdf.searchsorted(self.rng.random(batch_size), side="right")
-        lengths = self.episode_lengths[episodes]
-        drawn = (self.rng.random(batch_size) * lengths).astype(np.int64)
-        if self.anchor == "start":
-            starts, ends = drawn, np.minimum(drawn + self.context_len, lengths) - 1
+        if self.draw == "weighted":
+            candidates = self._row_cdf.searchsorted(self.rng.random(batch_size), side="right")
+            n_rows = len(self.weights)
+            kinds = np.asarray(self._kinds())
+            anchors, is_start = candidates % n_rows, kinds[candidates // n_rows]
+            episodes = self._episode_of_row[anchors]
+            drawn = anchors - self.episode_starts[episodes]
         else:
-            starts, ends = np.maximum(drawn - self.context_len + 1, 0), drawn
+            episodes = self._episode_cdf.searchsorted(self.rng.random(batch_size), side="right")
+            drawn = (self.rng.random(batch_size) * self.episode_lengths[episodes]).astype(np.int64)
+            if self.anchor == "mixed":
+                is_start = self.rng.random(batch_size) < 0.5
+            else:
+                is_start = np.full(batch_size, self.anchor == "start")
+        lengths = self.episode_lengths[episodes]
+        starts, ends = self._bounds(drawn, lengths, is_start)
         positions = starts[:, None] + self._offsets[None, :]
         valid = positions <= ends[:, None]
         # Padding gathers the segment's last real row so that every index is in range; its mask is zero.
@@ -158,12 +226,15 @@ class SegmentSampler(_SamplerRng):
         idx = th.as_tensor(rows, device=self.device)
         masks = th.as_tensor(valid, dtype=th.float32, device=self.device)
         timesteps = self.timesteps[idx]
+        weights = self.weights[idx] * masks
+        if self.draw == "weighted":
+            weights = weights * self._correction[th.as_tensor(candidates, device=self.device)][:, None]
         # Padding is zeroed: it can only be seen by later padding (causal attention) and carries no loss.
         return SegmentBatch(
             states=self.states[idx] * masks[..., None],
             actions=self.actions[idx] * masks[..., None],
             prompts=self.prompts[idx] * masks[..., None],
-            weights=self.weights[idx] * masks,
+            weights=weights,
             timesteps=timesteps * masks.long(),
             masks=masks,
             indices=rows,

@@ -34,7 +34,7 @@ import platform
 import secrets
 import zipfile
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -210,22 +210,23 @@ def _read_json(archive: zipfile.ZipFile, member: str, name: str) -> dict[str, An
         raise ValueError(f"'{name}' is corrupted: its '{member}' cannot be read ({error}).") from None
 
 
-def _check_archive(archive: zipfile.ZipFile, name: str, algorithm: type | None) -> dict[str, Any] | None:
-    """The metadata of an open model zip, or None for a zip of an sb3_adt that wrote none; raises if not a model."""
+def _check_archive(archive: zipfile.ZipFile, name: str, algorithm: type | None) -> ModelZip:
+    """What an open model zip holds (its metadata and its saved attributes); raises if it is not a model."""
     names = set(archive.namelist())
     if "data" not in names:
         raise ValueError(
             f"'{name}' is a zip file but not a saved model: it has no 'data' entry (an sb3_adt or "
             f"Stable-Baselines3 model zip has 'data', 'policy.pth' and '{METADATA_FILE}')."
         )
+    data = _read_json(archive, "data", name)
     if METADATA_FILE in names:
         metadata = _read_json(archive, METADATA_FILE, name)
         saved = metadata.get("algorithm")
         if algorithm is not None and saved != algorithm.__name__:
             raise ValueError(f"'{name}' holds a {saved} model, not a {algorithm.__name__}: load it with {saved}.load.")
-        return metadata
+        return ModelZip(metadata, frozenset(data))
     # Without our metadata the policy's module tells an older sb3_adt zip from another library's.
-    policy = _read_json(archive, "data", name).get("policy_class", {})
+    policy = data.get("policy_class", {})
     module = policy.get("__module__", "?") if isinstance(policy, dict) else "?"
     if not module.startswith("sb3_adt."):
         raise ValueError(
@@ -238,21 +239,31 @@ def _check_archive(archive: zipfile.ZipFile, name: str, algorithm: type | None) 
             f"'{name}' holds a model of another sb3_adt algorithm (its policy comes from '{module}'), not a "
             f"{algorithm.__name__}: load it with the class that saved it."
         )
-    return None
+    return ModelZip(None, frozenset(data))
 
 
-def check_model_file(path: str | pathlib.Path | io.BufferedIOBase, algorithm: type | None = None) -> dict | None:
+class ModelZip(NamedTuple):
+    """What :func:`read_model_file` found in a model zip, read without building anything."""
+
+    #: its ``sb3_adt.json`` (None for a zip of an sb3_adt that did not write it)
+    metadata: dict[str, Any] | None
+    #: the names of the attributes it saved (the keys of its ``data``)
+    attributes: frozenset[str]
+
+
+def read_model_file(path: str | pathlib.Path | io.BufferedIOBase, algorithm: type | None = None) -> ModelZip | None:
     """
-    Check that ``path`` is a whole sb3_adt model zip (of ``algorithm`` when given) before anything is built; the
-    file is only read. Each error names the file and what is wrong with it.
+    Check that ``path`` is a whole sb3_adt model zip (of ``algorithm`` when given) before anything is built, and
+    read its metadata and saved attribute names; the file is only read. Each error names the file and what is
+    wrong with it.
 
-    :param path: a path (``.zip`` is tried when missing, as in SB3) or a seekable binary stream
+    :param path: a path (``.zip`` is tried when missing, as in SB3) or a binary stream
     :param algorithm: the class that will load it, e.g. ``VADT``
-    :return: the zip's ``sb3_adt.json`` (None for a zip of an sb3_adt that did not write it)
+    :return: what it holds; None for a stream that cannot seek (read once: SB3's own checks are all there is)
     """
     if not isinstance(path, (str, pathlib.Path)):
         if not (hasattr(path, "seekable") and path.seekable()):
-            return None  # A stream read once: SB3's own checks are all there is.
+            return None
         start = path.tell()
         try:
             with zipfile.ZipFile(path) as archive:
@@ -282,31 +293,23 @@ def check_model_file(path: str | pathlib.Path | io.BufferedIOBase, algorithm: ty
             ) from None
 
 
-def saved_attribute_names(path: pathlib.Path | io.BufferedIOBase) -> set[str] | None:
+def check_model_file(path: str | pathlib.Path | io.BufferedIOBase, algorithm: type | None = None) -> dict | None:
     """
-    The names of the attributes a model zip saved (the keys of its ``data``), read without building anything;
-    None for a stream that cannot seek (read once by SB3).
+    Check that ``path`` is a whole sb3_adt model zip (of ``algorithm`` when given), as :func:`read_model_file`.
 
-    :param path: a checked model zip (:func:`prepare_load`'s path) or a seekable binary stream
+    :param path: a path (``.zip`` is tried when missing, as in SB3) or a seekable binary stream
+    :param algorithm: the class that will load it, e.g. ``VADT``
+    :return: the zip's ``sb3_adt.json`` (None for a zip of an sb3_adt that did not write it)
     """
-    if not isinstance(path, (str, pathlib.Path)):
-        if not (hasattr(path, "seekable") and path.seekable()):
-            return None
-        start = path.tell()
-        try:
-            with zipfile.ZipFile(path) as archive:
-                return set(_read_json(archive, "data", repr(path)))
-        finally:
-            path.seek(start)
-    with zipfile.ZipFile(path) as archive:
-        return set(_read_json(archive, "data", str(path)))
+    found = read_model_file(path, algorithm)
+    return None if found is None else found.metadata
 
 
-def prepare_load(
+def prepare_model_load(
     path: str | pathlib.Path | io.BufferedIOBase, algorithm: type
-) -> tuple[pathlib.Path | io.BufferedIOBase, dict | None]:
+) -> tuple[pathlib.Path | io.BufferedIOBase, ModelZip]:
     """
-    The file or stream that ``algorithm.load`` gives SB3, checked by :func:`check_model_file`, and its metadata.
+    The file or stream that ``algorithm.load`` gives SB3, checked and read by :func:`read_model_file`.
 
     :param path: a path (``.zip`` is tried when missing) or a binary stream (read once when it cannot seek)
     :param algorithm: the class that will load it
@@ -315,7 +318,20 @@ def prepare_load(
         path = resolve_load_path(path)  # the file checked is the file SB3 reads
     elif not (hasattr(path, "seekable") and path.seekable()):
         path = io.BytesIO(path.read())  # read once: its version must be known before SB3 reads it
-    return path, check_model_file(path, algorithm)
+    return path, cast(ModelZip, read_model_file(path, algorithm))  # a path or a seekable stream by now
+
+
+def prepare_load(
+    path: str | pathlib.Path | io.BufferedIOBase, algorithm: type
+) -> tuple[pathlib.Path | io.BufferedIOBase, dict | None]:
+    """
+    The file or stream that ``algorithm.load`` gives SB3, checked by :func:`read_model_file`, and its metadata.
+
+    :param path: a path (``.zip`` is tried when missing) or a binary stream (read once when it cannot seek)
+    :param algorithm: the class that will load it
+    """
+    path, found = prepare_model_load(path, algorithm)
+    return path, found.metadata
 
 
 def explain_load_error(error: ValueError, path: Any) -> ValueError | None:

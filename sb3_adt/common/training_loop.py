@@ -25,7 +25,7 @@ from sb3_adt.common import callbacks, save_util
 from sb3_adt.common.losses import weighted_regression
 from sb3_adt.common.policies import HierarchicalTransformerPolicy
 from sb3_adt.common.precision import bf16_choice, bf16_is_fast, compile_enabled, compiled
-from sb3_adt.common.samplers import SegmentSampler, TransitionSampler
+from sb3_adt.common.samplers import SegmentSampler, SegmentSource, TransitionSampler, TransitionSource
 
 #: The longest warm-up, as a share of the steps that a ``learn`` call ends at.
 WARMUP_FRACTION = 0.1
@@ -90,7 +90,7 @@ class OfflineTrainingLoop(BaseAlgorithm):
 
     # ---- hooks of the concrete algorithms ------------------------------------------------------------------
 
-    def _critic_update(self, sampler: TransitionSampler) -> dict[str, th.Tensor]:
+    def _critic_update(self, sampler: TransitionSource) -> dict[str, th.Tensor]:
         """One gradient step of the embedded critic."""
         return {}
 
@@ -120,6 +120,7 @@ class OfflineTrainingLoop(BaseAlgorithm):
         progress_bar: bool = False,
         checkpoint: Callable[[Any], None] | None = None,
         checkpoint_every: int = 0,
+        stop: Callable[[], bool] | None = None,
     ) -> None:
         """
         Pretrain the embedded critic for ``critic_steps`` gradient steps (done once, by the first ``learn``).
@@ -132,6 +133,8 @@ class OfflineTrainingLoop(BaseAlgorithm):
         :param checkpoint: called with the model every ``checkpoint_every`` steps (not after the last one), to
             save it (``model.save``; the benchmark keeps only the critic's part)
         :param checkpoint_every: steps between two calls of ``checkpoint`` (0: never)
+        :param stop: asked after every step; ``True`` ends the pretraining there, and ``critic_steps`` becomes the
+            steps taken (a compute budget rather than a step count, as the benchmark's ``cpu-time`` suite gives)
         """
         if getattr(self, "_logger", None) is None:
             self._logger = configure_logger(self.verbose, self.tensorboard_log, "critic")
@@ -179,6 +182,9 @@ class OfflineTrainingLoop(BaseAlgorithm):
                 due = checkpoint_every > 0 and (step + 1) % checkpoint_every == 0 and step + 1 < self.critic_steps
                 if checkpoint is not None and due:
                     checkpoint(self)
+                if stop is not None and stop():
+                    self.critic_steps = self._critic_num_timesteps
+                    break
         finally:
             self._critic_sampler = None
             if compile_critic:
@@ -226,16 +232,20 @@ class OfflineTrainingLoop(BaseAlgorithm):
         """Whether the critic and the transformer train under bf16 autocast on this device (``bf16`` resolved)."""
         return bf16_is_fast(self.device) if self.bf16 == "auto" else bool(self.bf16)
 
-    def train_step(self) -> dict[str, th.Tensor | float]:
+    def train_step(self, sampler: SegmentSource | None = None) -> dict[str, th.Tensor | float]:
         """
         One gradient step of the low-level transformer on a batch of relabeled segments.
 
         Only the forward pass runs under autocast; the loss is computed in fp32 and the fp32 master weights are
         updated. The loss is returned as a tensor, so that nothing waits for the device until it is logged.
+
+        :param sampler: where the batch is drawn from (default: the dataset's segments, ``_segment_sampler``;
+            ``learn_online`` passes its mix of offline and online segments)
         """
-        assert self._segment_sampler is not None
+        sampler = self._segment_sampler if sampler is None else sampler
+        assert sampler is not None
         self.policy.set_training_mode(True)
-        batch = self._segment_sampler.sample(self.batch_size)
+        batch = sampler.sample(self.batch_size)
         loss_fn = self._compiled_actor_loss or actor_loss
         loss = loss_fn(self.policy.transformer, batch, self.device.type, self.bf16_enabled, self.self_normalize_weights)
         lr = self._update_learning_rate_warmup()

@@ -297,9 +297,23 @@ def check_episode_lengths(data: OfflineData, context_len: int) -> None:
         )
 
 
+def check_switch(name: str, value: Any) -> None:
+    """
+    Raise unless ``value`` is True, False (numpy's too) or ``"auto"``: 1, 0.0 or ``"yes"`` are refused, not read as
+    a switch.
+
+    :param name: the argument's name, for the message
+    :param value: its value
+    """
+    if isinstance(value, (bool, np.bool_)) or (isinstance(value, str) and value == "auto"):
+        return
+    raise ValueError(f"{name} must be True, False or 'auto', got {value!r}")
+
+
 def check_training_arguments(
     *,
     bf16: Any,
+    compile: Any,
     learning_rate: Any,
     batch_size: Any,
     context_len: Any,
@@ -311,8 +325,8 @@ def check_training_arguments(
     reward_shift: Any,
 ) -> None:
     """Raise for the first invalid argument of ``OfflineAlgorithm`` (those that every algorithm shares)."""
-    if bf16 not in (True, False, "auto"):
-        raise ValueError(f"bf16 must be True, False or 'auto', got {bf16!r}")
+    check_switch("bf16", bf16)
+    check_switch("compile", compile)
     check_learning_rate("learning_rate", learning_rate)
     check_int("batch_size", batch_size, 1)
     check_int("context_len", context_len, 1)

@@ -110,8 +110,8 @@ class HIQLCritic(nn.Module):
         high_level_net_arch = net_arch if high_level_net_arch is None else list(high_level_net_arch)
         self.gamma, self.expectile, self.polyak = gamma, expectile, polyak
         self.high_level_beta, self.weight_clip = high_level_beta, weight_clip
-        # Two separate networks, not an EnsembleMLP: with LayerNorm at width 512 the batched form was 10-20% slower
-        # on CPU (its per-member LayerNorm affine is extra passes over the activations).
+        # Two separate networks, not an EnsembleMLP: with LayerNorm the batched form was the slower on CPU, its
+        # per-member LayerNorm affine being extra passes over the activations (docs/guide/speed.rst, "bfloat16").
         self.v_nets = nn.ModuleList([mlp(observation_dim + goal_dim, 1, net_arch, layer_norm=True) for _ in range(2)])
         self.v_targets = copy.deepcopy(self.v_nets).requires_grad_(False)
         self.high_level_policy = GaussianSubgoalPolicy(observation_dim, goal_dim, subgoal_dim, high_level_net_arch)

@@ -37,7 +37,7 @@ def bf16_autocast(device: th.device, enabled: bool) -> contextlib.AbstractContex
     inside a caller's autocast region.
     """
     if not enabled and not autocast_enabled(device.type):
-        # Nothing to turn off: entering th.autocast costs tens of microseconds, ~2% of an fp32 IQL step.
+        # Nothing to turn off, and entering th.autocast costs a share of a small fp32 step (docs/guide/speed.rst).
         return contextlib.nullcontext()
     return th.autocast(device_type=device.type, dtype=th.bfloat16, enabled=enabled)
 

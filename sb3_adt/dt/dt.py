@@ -97,7 +97,7 @@ class DT(OfflineAlgorithm):
         max_grad_norm: float = 0.25,
         bf16: bool | Literal["auto"] = False,
         compile: bool | Literal["auto"] = False,
-        segment_anchor: Literal["start", "end"] = "start",
+        segment_anchor: Literal["start", "end", "mixed"] = "start",
         download: bool = False,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,

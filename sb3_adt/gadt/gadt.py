@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, ClassVar, Literal
 
 import minari
@@ -59,11 +60,9 @@ class GADT(OfflineAlgorithm):
     :param env: optional evaluation env (goal dict observations)
     :param learning_rate: transformer learning rate
     :param batch_size: transformer minibatch size (segments)
-    :param context_len: K, timesteps per segment (paper: 10 for G-ADT). Measured at a CPU budget on the PointMaze
-        recipes (critic 6k steps, transformer 2k, 3 seeds; ``studies/gadt_context.py``), 1 reached HIQL's
-        success rate and 10 stayed below it, most of the gap from the past action tokens (on the large maze
-        leaving them out, now ``context_actions``' default, recovered it): at small budgets prefer
-        ``context_len=1``
+    :param context_len: K, timesteps per segment (paper: 10 for G-ADT). At small budgets prefer
+        ``context_len=1``: how 1 and 10 scored against HIQL at a CPU budget is on the G-ADT docs page, "Results:
+        G-ADT against HIQL on PointMaze"
     :param way_steps: k, the steps between a state and its subgoal (paper: 30, 20 for kitchen partial / mixed)
     :param beta: inverse temperature of the low-level AWR loss (paper: 1.0 for all G-ADT datasets)
     :param prompt_space: ``"observation"`` (the paper and HIQL: the subgoal is an observation) or ``"goal"`` (an
@@ -105,15 +104,17 @@ class GADT(OfflineAlgorithm):
     :param segment_anchor: ``"end"`` (the default) or ``"start"`` (the paper's, DT's and the authors' code's
         sampling, its default in sb3_adt 0.2.0): whether the step drawn uniformly ends or starts a training
         segment. Drawn ends train an episode's first ``context_len - 1`` steps, where every evaluation begins, as
-        often as its middle. Measured at a CPU budget on the PointMaze recipes (each seed's critic shared): ends
-        score above starts on every seed of the medium maze and at or above them on the large one (RESULTS.md,
-        "Why the AWR transformers learn slower than DT at the same budget")
+        often as its middle (how ends and starts scored on the mazes: studies/results/awr_screen.md, "G-ADT on the
+        mazes"). ``"mixed"``: each segment one or the other at even odds, so that both ends of an episode train
     :param context_actions: whether the low-level transformer's action tokens carry the context's past actions.
         ``False`` (the default) keeps the paper's two tokens per step, the action tokens holding only the timestep;
-        ``True`` is the paper's and the authors' code's, and what zips saved without the argument keep.
-        Measured at a CPU budget on the PointMaze recipes (context 10, drawn ends, each seed's critic shared):
-        without the past actions G-ADT scores above them on every seed of the large maze (RESULTS.md, "G-ADT on
-        the mazes"). ``policy_kwargs=dict(context_actions=...)`` overrides it
+        ``True`` is the paper's and the authors' code's, and what zips saved without the argument keep (how both
+        scored on the mazes: studies/results/awr_screen.md, "G-ADT on the mazes"). This argument is G-ADT's one way
+        to set it: a ``context_actions`` key of ``policy_kwargs`` is taken as this argument, with a
+        ``FutureWarning``
+    :param segment_sampling: ``"uniform"`` (the paper's) or ``"weighted"``: training segments drawn in proportion
+        to the sum of their AWR weights, the loss corrected so that its expectation is the uniform draw's (see
+        :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`)
     :param download: download a dataset id that is not present locally
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy on creation
@@ -176,8 +177,9 @@ class GADT(OfflineAlgorithm):
         critic_batch_size: int = 1024,
         reward_scale: float = 1.0,
         reward_shift: float = 0.0,
-        segment_anchor: Literal["start", "end"] = "end",
+        segment_anchor: Literal["start", "end", "mixed"] = "end",
         context_actions: bool = False,
+        segment_sampling: Literal["uniform", "weighted"] = "uniform",
         download: bool = False,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -219,12 +221,24 @@ class GADT(OfflineAlgorithm):
         self.critic_net_arch = critic_net_arch
         self.high_level_net_arch = high_level_net_arch
         self.high_level_beta = high_level_beta
+        policy_kwargs = dict(policy_kwargs or {})
+        if "context_actions" in policy_kwargs:
+            # The calls of before this argument existed keep working, and say where the setting now goes.
+            context_actions = policy_kwargs.pop("context_actions")
+            name = type(self).__name__
+            warnings.warn(
+                f"{name}(policy_kwargs=dict(context_actions={context_actions!r})) is deprecated: pass "
+                f"{name}(context_actions={context_actions!r}), G-ADT's own argument (used here as that).",
+                FutureWarning,
+                stacklevel=2,
+            )
         self.context_actions = bool(context_actions)
         super().__init__(
             policy, dataset, env, learning_rate, batch_size, context_len, warmup_steps=warmup_steps,
             max_grad_norm=max_grad_norm, bf16=bf16, compile=compile,
             critic_steps=critic_steps, critic_batch_size=critic_batch_size,
             reward_scale=reward_scale, reward_shift=reward_shift, segment_anchor=segment_anchor, download=download,
+            segment_sampling=segment_sampling,
             tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs, verbose=verbose, seed=seed, device=device,
             _init_setup_model=False,
         )  # fmt: skip
@@ -238,6 +252,14 @@ class GADT(OfflineAlgorithm):
     @classmethod
     def _legacy_attributes(cls) -> dict[str, Any]:
         return {**super()._legacy_attributes(), "high_level_goals": "value"}
+
+    def _setup_model(self) -> None:
+        # A zip saved while policy_kwargs could carry context_actions built its policy from that key: it becomes
+        # the argument, so that the model acts as it was trained and says so.
+        if "context_actions" in self.policy_kwargs:
+            self.policy_kwargs = dict(self.policy_kwargs)
+            self.context_actions = bool(self.policy_kwargs.pop("context_actions"))
+        super()._setup_model()
 
     def _policy_kwargs(self) -> dict[str, Any]:
         return {

@@ -48,6 +48,9 @@ class IQL(VADT):
     :param critic_batch_size: critic minibatch size (transitions)
     :param reward_scale: critic rewards are ``reward * reward_scale + reward_shift``
     :param reward_shift: see ``reward_scale`` (e.g. -1 for AntMaze)
+    :param segment_sampling: ``"uniform"`` or ``"weighted"``: the actor's transitions drawn in proportion to their
+        AWR weights, the loss corrected so that its expectation is the uniform draw's (see
+        :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`)
     :param download: download a dataset id that is not present locally
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy on creation
@@ -96,6 +99,7 @@ class IQL(VADT):
         critic_batch_size: int = 256,
         reward_scale: float = 1.0,
         reward_shift: float = 0.0,
+        segment_sampling: Literal["uniform", "weighted"] = "uniform",
         download: bool = False,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -112,6 +116,6 @@ class IQL(VADT):
             warmup_steps=warmup_steps, max_grad_norm=max_grad_norm, bf16=bf16, compile=compile,
             critic_steps=critic_steps,
             critic_batch_size=critic_batch_size, reward_scale=reward_scale, reward_shift=reward_shift,
-            download=download, tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs, verbose=verbose,
-            seed=seed, device=device, _init_setup_model=_init_setup_model,
+            segment_sampling=segment_sampling, download=download, tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs, verbose=verbose, seed=seed, device=device, _init_setup_model=_init_setup_model,
         )  # fmt: skip

@@ -13,7 +13,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from sb3_adt.common.datasets import OfflineData
 from sb3_adt.common.losses import awr_weights
 from sb3_adt.common.offline_algorithm import OfflineAlgorithm
-from sb3_adt.common.samplers import TransitionSampler
+from sb3_adt.common.samplers import TransitionSource
 from sb3_adt.common.validation import check_choice, check_learning_rate, check_net_arch, check_positive, check_range
 from sb3_adt.vadt.policies import VADTPolicy
 
@@ -69,10 +69,12 @@ class VADT(OfflineAlgorithm):
         sampling, its default in sb3_adt 0.2.0): whether the step drawn uniformly ends or starts a training
         segment. Drawn starts train an episode's first ``context_len - 1`` steps, the ones every evaluation begins
         with, in fewer segments than its middle; drawn ends train every step in the same number of segments (and
-        an episode's last steps less). Measured at a CPU budget on five MuJoCo datasets, 3 seeds each: ends lift
-        walker2d medium-replay far above starts and change no other dataset beyond the seeds' spread; on the
-        stitch task, whose episodes are no longer than the context, they finish lower (RESULTS.md, "Why the AWR
-        transformers learn slower than DT at the same budget")
+        an episode's last steps less); how ends and starts scored at a CPU budget is in
+        studies/results/awr_screen.md. ``"mixed"``: each segment one or the other at even odds, so that both ends
+        of an episode train
+    :param segment_sampling: ``"uniform"`` (the paper's) or ``"weighted"``: training segments drawn in proportion
+        to the sum of their AWR weights, the loss corrected so that its expectation is the uniform draw's (see
+        :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`)
     :param download: download a dataset id that is not present locally
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy on creation
@@ -121,7 +123,8 @@ class VADT(OfflineAlgorithm):
         critic_batch_size: int = 256,
         reward_scale: float = 1.0,
         reward_shift: float = 0.0,
-        segment_anchor: Literal["start", "end"] = "end",
+        segment_anchor: Literal["start", "end", "mixed"] = "end",
+        segment_sampling: Literal["uniform", "weighted"] = "uniform",
         download: bool = False,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -160,6 +163,7 @@ class VADT(OfflineAlgorithm):
             max_grad_norm=max_grad_norm, bf16=bf16, compile=compile,
             critic_steps=critic_steps, critic_batch_size=critic_batch_size,
             reward_scale=reward_scale, reward_shift=reward_shift, segment_anchor=segment_anchor, download=download,
+            segment_sampling=segment_sampling,
             tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs, verbose=verbose, seed=seed, device=device,
             _init_setup_model=False,
         )  # fmt: skip
@@ -192,7 +196,7 @@ class VADT(OfflineAlgorithm):
             params = {**params, "policy.critic.q_optimizer": upgraded}
         super().set_parameters(params, exact_match=exact_match, device=device)
 
-    def _critic_update(self, sampler: TransitionSampler) -> dict[str, th.Tensor]:
+    def _critic_update(self, sampler: TransitionSource) -> dict[str, th.Tensor]:
         return self.policy.critic.train_step(sampler.sample(self.critic_batch_size), bf16=self.bf16_enabled)
 
     def _relabel(self, rows: np.ndarray, states: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:

@@ -8,12 +8,13 @@ of :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`, so V-ADT, IQL an
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
 from collections import deque
-from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
 
+import minari
 import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import maybe_make_env
@@ -21,13 +22,21 @@ from stable_baselines3.common.callbacks import BaseCallback, ProgressBarCallback
 from stable_baselines3.common.noise import ActionNoise, VectorizedActionNoise
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
-from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_adt.common import callbacks, save_util
 from sb3_adt.common.context import TransformerContext
 from sb3_adt.common.datasets import OfflineData, observation_to_state
 from sb3_adt.common.online_buffer import OnlineBuffer, carry_rng, check_buffer_memory, online_count
+from sb3_adt.common.online_checkpoint import (
+    BUFFER_FILE,
+    MODEL_FILE,
+    OnlineRun,
+    latest_checkpoint,
+    prepare_resume,
+    read_run_state,
+)
 from sb3_adt.common.online_labels import PromptRange
+from sb3_adt.common.online_rollout import Rollout, rollout_base_seed, with_taken_actions
 from sb3_adt.common.online_trainer import OnlineTrainer, offset_seed
 from sb3_adt.common.precision import compile_enabled, compiled
 from sb3_adt.common.relabel import dataset_tensors
@@ -47,39 +56,6 @@ def check_train_freq(train_freq: int | tuple[int, str]) -> tuple[int, str]:
     return int(frequency), unit
 
 
-def with_taken_actions(context: Any, scaled_actions: np.ndarray) -> Any:
-    """
-    ``predict``'s new context with the action actually taken (noisy, scaled to [-1, 1]) in place of the predicted
-    one at each env's last position: the transformer's action tokens must be the actions the env received.
-    A Markov policy's state (None) is returned as it is.
-    """
-    if not isinstance(context, TransformerContext):
-        return context
-    window = context.window.clone()
-    rows = np.arange(context.n_envs)
-    action_dim = scaled_actions.shape[-1]
-    window[rows, context.lengths - 1, window.shape[-1] - action_dim :] = th.as_tensor(
-        scaled_actions.reshape(context.n_envs, -1), dtype=window.dtype, device=window.device
-    )
-    return TransformerContext(
-        context.owner, window, context.window_timesteps, context.lengths.copy(), context.steps.copy()
-    )
-
-
-@dataclass
-class _Rollout:
-    """The rollout between env steps, kept between ``learn_online`` calls and never saved (SB3's ``_last_obs``)."""
-
-    env: VecEnv
-    observations: Any
-    context: Any = None
-    episode_starts: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
-    rewards: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
-    episode_steps: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    # Per env, the steps of its episode in progress: (state, next state, action, reward).
-    partial: list[list[tuple[np.ndarray, np.ndarray, np.ndarray, float]]] = field(default_factory=list)
-
-
 class OnlineFineTuning(OfflineTrainingLoop):
     """
     ``learn_online``, ``save_replay_buffer`` and ``load_replay_buffer`` of the offline algorithms (a base class of
@@ -92,7 +68,9 @@ class OnlineFineTuning(OfflineTrainingLoop):
     replay_buffer: OnlineBuffer | None = None
     # Critic steps taken online (the pretraining's are _critic_num_timesteps); the default is for older zips.
     _online_critic_updates: int = 0
-    _online_rollout: _Rollout | None = None
+    _online_rollout: Rollout | None = None
+    # The loop state of the learn_online that runs (None between calls), for OnlineCheckpointCallback.
+    _online_run: OnlineRun | None = None
     # The samplers of the learn_online that runs (None between calls).
     _online_trainer: OnlineTrainer | None = None
     # Declared for the type checker; set by OfflineAlgorithm.
@@ -133,7 +111,7 @@ class OnlineFineTuning(OfflineTrainingLoop):
         self.replay_buffer = buffer
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "replay_buffer", "_online_rollout", "_online_trainer"]
+        return [*super()._excluded_save_params(), "replay_buffer", "_online_rollout", "_online_trainer", "_online_run"]
 
     # ---- the online samplers -----------------------------------------------------------------------------------
 
@@ -220,7 +198,9 @@ class OnlineFineTuning(OfflineTrainingLoop):
         cannot be saved, so the episodes in progress at the save are dropped and the new env starts new episodes,
         as the uninterrupted run does when it is given a new env. Each call ends with the dataset's segments
         relabeled by the final critic, as a loaded model's are; numpy's global generator, which SB3's action noise
-        draws from, is saved and resumed with torch's.
+        draws from, is saved and resumed with torch's. A run killed part-way resumes exactly from the checkpoints
+        of :class:`~sb3_adt.common.online_checkpoint.OnlineCheckpointCallback` with :meth:`resume_online`: each
+        episode starts from a reset seeded from the model's seed, so that its steps can be replayed.
 
         :param total_timesteps: env steps to take
         :param env: the env to fine-tune in (default: the model's); its spaces must be the dataset's, and it is
@@ -306,22 +286,72 @@ class OnlineFineTuning(OfflineTrainingLoop):
                 self._segment_sampler.set_rng_state(resumed["segment_sampler"])
         rollout = self._online_rollout
         if reset_num_timesteps or rollout is None or rollout.env is not self.env:
-            rollout = self._online_rollout = self._reset_rollout(self.env)
-        trainer = self._online_trainer = OnlineTrainer(self, online_fraction, min(online_ramp, buffer_size))
-        run_compiled = self._start_compiled(utd_ratio * (total_timesteps - self.num_timesteps))
+            rollout = self._online_rollout = Rollout.start(self.env, rollout_base_seed(self.seed, self.num_timesteps))
+        trainer = OnlineTrainer(self, online_fraction, min(online_ramp, buffer_size))
+        run = OnlineRun(
+            total_timesteps=total_timesteps, log_interval=log_interval, utd_ratio=utd_ratio,
+            learning_starts=learning_starts, frequency=frequency, unit=unit, online_fraction=online_fraction,
+            ramp=trainer.segments.ramp, action_noise=action_noise,
+            run_compiled=self._start_compiled(utd_ratio * (total_timesteps - self.num_timesteps)),
+        )  # fmt: skip
+        self._run_online(cb, rollout, trainer, run)
+        return self
+
+    def _run_online(self, callback: BaseCallback, rollout: Rollout, trainer: OnlineTrainer, run: OnlineRun) -> None:
+        """The fine-tuning loop of ``learn_online`` and ``resume_online``, and what it leaves behind."""
+        self._online_trainer, self._online_run = trainer, run
         try:
-            self._fine_tune(cb, rollout, trainer, total_timesteps, log_interval, utd_ratio, action_noise,
-                            learning_starts, frequency, unit)  # fmt: skip
+            self._fine_tune(callback, rollout, trainer, run)
         finally:
-            self._online_trainer = None
+            self._online_trainer = self._online_run = None
             self._compiled_actor_loss = None
-            if run_compiled:
+            if run.run_compiled:
                 self._compile_critic(False)
             if trainer.has_critic:
                 # Offline training (and a save) goes on from the dataset's segments labeled by the critic the
                 # run ends with, as a loaded model's are.
                 self._segment_sampler = carry_rng(self._make_segment_sampler(), trainer.segments.offline)
-        return self
+
+    @classmethod
+    def resume_online(
+        cls: type[SelfOnline],
+        path: str | os.PathLike,
+        env: GymEnv,
+        dataset: str | minari.MinariDataset | OfflineData | None = None,
+        callback: MaybeCallback = None,
+        progress_bar: bool = False,
+        tb_log_name: str | None = None,
+        device: th.device | str = "auto",
+    ) -> SelfOnline:
+        """
+        Continue an online run from a checkpoint of
+        :class:`~sb3_adt.common.online_checkpoint.OnlineCheckpointCallback` to the end that its ``learn_online``
+        call was given, with that call's arguments (the action noise in the state it had).
+
+        An env's state cannot be saved: each episode in progress is replayed into ``env`` from its seeded reset
+        with the actions it had received (:mod:`sb3_adt.common.online_rollout`). Where the replay gives the
+        saved observations, the run goes on as the uninterrupted one did, and ends with the same weights,
+        optimizers and buffer. An env whose replay differs (dynamics that depend on more than the reset seed and
+        the actions, or an env wrapped in a VecEnv wrapper that changes observations) drops its episode in
+        progress and starts a new one, with a warning: the run then goes on from an episode boundary.
+
+        :param path: a checkpoint folder, or the ``save_path`` that holds them (the one of the most env steps)
+        :param env: an env of the run's kind, as many envs as the run had (a new one: its state is rebuilt)
+        :param dataset: the dataset the run trained on (default: the zip's dataset id, loaded locally)
+        :param callback: callback(s) of the rest of the run (an OnlineCheckpointCallback goes on saving)
+        :param progress_bar: display a progress bar over the remaining env steps
+        :param tb_log_name: the name of the run for TensorBoard logging (default: the algorithm's and ``_online``)
+        :param device: device to load the model on
+        :return: the model, at the end of the run
+        """
+        folder = latest_checkpoint(path)
+        state = read_run_state(folder)
+        model = cls.load(folder / MODEL_FILE, env=env, device=device, dataset=dataset)
+        model.load_replay_buffer(folder / BUFFER_FILE)
+        model._run_online(
+            *prepare_resume(model, state, callback, progress_bar, tb_log_name or f"{cls.__name__}_online")
+        )
+        return model
 
     def _start_compiled(self, updates: float) -> bool:
         """Compile the actor's loss and the critic's losses for a run of ``updates`` steps where ``compile`` says."""
@@ -341,55 +371,37 @@ class OnlineFineTuning(OfflineTrainingLoop):
         if set_compiled is not None:
             set_compiled(enabled)
 
-    def _reset_rollout(self, env: VecEnv) -> _Rollout:
-        n = env.num_envs
-        return _Rollout(
-            env=env, observations=env.reset(), episode_starts=np.ones(n, bool), rewards=np.zeros(n, np.float32),
-            episode_steps=np.zeros(n, np.int64), partial=[[] for _ in range(n)],
-        )  # fmt: skip
-
-    def _fine_tune(
-        self,
-        callback: BaseCallback,
-        rollout: _Rollout,
-        trainer: OnlineTrainer,
-        total_timesteps: int,
-        log_interval: int,
-        utd_ratio: float,
-        action_noise: ActionNoise | None,
-        learning_starts: int,
-        frequency: int,
-        unit: str,
-    ) -> None:
+    def _fine_tune(self, callback: BaseCallback, rollout: Rollout, trainer: OnlineTrainer, run: OnlineRun) -> None:
+        # The loop's counters live in ``run``, so that a checkpoint taken at any env step resumes the same round.
         self.start_time = time.time_ns()
+        total_timesteps = run.total_timesteps  # noqa: F841 (SB3's ProgressBarCallback reads it from the locals)
         callback.on_training_start(locals(), globals())
-        logs: dict[str, Any] = {}
-        owed = 0.0
         going = True
-        while going and self.num_timesteps < total_timesteps:
-            callback.on_rollout_start()
-            steps = episodes = 0
-            while (steps if unit == "step" else episodes) < frequency and self.num_timesteps < total_timesteps:
-                done = self._env_step(rollout, action_noise, trainer.prompt_range)
-                steps += 1
-                episodes += int(done.sum())
+        while going and self.num_timesteps < run.total_timesteps:
+            if run.round_steps == 0 and run.round_episodes == 0:
+                callback.on_rollout_start()
+            while run.round_done() is False and self.num_timesteps < run.total_timesteps:
+                done = self._env_step(rollout, run.action_noise, trainer.prompt_range)
+                run.round_steps += 1
+                run.round_episodes += int(done.sum())
                 callback.update_locals(locals())
                 if not callback.on_step():
                     going = False
                     break
-                if done.any() and self._episode_num % log_interval < int(done.sum()):
-                    self._dump_online_logs(logs, trainer.prompt_range)
+                if done.any() and self._episode_num % run.log_interval < int(done.sum()):
+                    self._dump_online_logs(run.logs, trainer.prompt_range)
             callback.on_rollout_end()
-            if not going or self.num_timesteps <= learning_starts:
+            steps, run.round_steps, run.round_episodes = run.round_steps, 0, 0
+            if not going or self.num_timesteps <= run.learning_starts:
                 continue
-            owed += utd_ratio * steps * rollout.env.num_envs
-            n_updates, owed = int(owed), owed - int(owed)
-            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+            run.owed += run.utd_ratio * steps * rollout.env.num_envs
+            n_updates, run.owed = int(run.owed), run.owed - int(run.owed)
+            self._update_current_progress_remaining(self.num_timesteps, run.total_timesteps)
             for _ in range(n_updates):
-                logs = trainer.update()
+                run.logs = trainer.update()
         callback.on_training_end()
 
-    def _env_step(self, rollout: _Rollout, action_noise: ActionNoise | None, prompt_range: PromptRange) -> np.ndarray:
+    def _env_step(self, rollout: Rollout, action_noise: ActionNoise | None, prompt_range: PromptRange) -> np.ndarray:
         """One step of every env; completed episodes go into the buffer. Returns the envs whose episode ended."""
         env, n = rollout.env, rollout.env.num_envs
         # The policy's predict is the model's (DT's adds only a warning when no rewards are given).
@@ -406,7 +418,8 @@ class OnlineFineTuning(OfflineTrainingLoop):
             actions = self.policy.unscale_action(scaled)
             context = with_taken_actions(context, scaled)
         states = observation_to_state(rollout.observations, 1, self.policy.state_keys)
-        new_observations, rewards, dones, infos = env.step(actions.reshape((n, *(self.action_space.shape or ()))))
+        env_actions = actions.reshape((n, *(self.action_space.shape or ())))
+        new_observations, rewards, dones, infos = env.step(env_actions)
         assert not isinstance(new_observations, tuple), "check_spaces refuses tuple observation spaces"
         rewards = np.asarray(rewards, dtype=np.float32)
         bad = np.flatnonzero(~np.isfinite(rewards))
@@ -424,18 +437,19 @@ class OnlineFineTuning(OfflineTrainingLoop):
             if terminal is not None:
                 next_states[done] = observation_to_state(terminal, 0, self.policy.state_keys).reshape(-1)
         self._update_info_buffer(infos, dones)
+        rollout.observations, rollout.context = new_observations, context
         for i in range(n):
-            rollout.partial[i].append((states[i], next_states[i], actions[i].astype(np.float32), float(rewards[i])))
+            step = (states[i], next_states[i], actions[i].astype(np.float32), float(rewards[i]))
+            rollout.record(i, step, env_actions[i])
             if dones[i]:
                 self._store_episode(rollout.partial[i], truncated=bool(infos[i].get("TimeLimit.truncated", False)))
-                rollout.partial[i] = []
+                rollout.end_episode(i)  # the next episode from its seeded reset
                 self._episode_num += 1
                 if isinstance(action_noise, VectorizedActionNoise):
                     action_noise.reset([i])
                 elif action_noise is not None:
                     action_noise.reset()
         rollout.episode_steps = np.where(dones, 0, rollout.episode_steps + 1)
-        rollout.observations, rollout.context = new_observations, context
         rollout.episode_starts, rollout.rewards = np.asarray(dones, bool), rewards
         return np.asarray(dones, bool)
 

@@ -73,7 +73,7 @@ class OnlineTrainer:
                                              version=lambda: model._online_critic_updates)  # fmt: skip
         self._seen = -1
 
-    def _take_new_episodes(self) -> None:
+    def take_new_episodes(self) -> None:
         model, buffer = self.model, self.model.replay_buffer
         if buffer is None or not buffer.n_episodes or buffer.n_added == self._seen:
             return
@@ -86,7 +86,7 @@ class OnlineTrainer:
     def update(self) -> dict[str, Any]:
         """One critic step (when there is a critic) and one actor step on the mixed batches; their logs."""
         model = self.model
-        self._take_new_episodes()
+        self.take_new_episodes()
         logs: dict[str, Any] = {}
         if self.critic_samples is not None:
             logs.update({f"critic_{k}": v for k, v in model._critic_update(self.critic_samples).items()})

@@ -185,3 +185,41 @@ def test_a_critic_pretraining_stopped_part_way_goes_on_and_ends_with_the_uninter
     assert all(th.equal(ours[k], theirs[k]) for k in ours)
     # The critic only: its partial save leaves the low level untouched, so the actor starts as a fresh one.
     assert any(not k.startswith(("critic.", "state_", "goal_")) for k in ours)
+
+
+@pytest.mark.parametrize("algorithm", ["vadt", "iql"])
+def test_a_cached_critic_comes_with_its_optimizers(in_process, algorithm):
+    """A run that loads the cache fine-tunes from the Adam moments of the run that pretrained the critic."""
+    from stable_baselines3.common.save_util import recursive_getattr
+
+    from sb3_adt.benchmark import training
+    from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, import_object, load_offline_data
+
+    suite = SUITES["smoke"]
+    spec = suite.datasets["stitch"]
+    data, _, _ = load_offline_data(spec)
+    kwargs = training.build_kwargs(suite, algorithm, spec, 0)
+
+    def model():
+        return import_object(ALGORITHMS[algorithm].path)(dataset=data, **kwargs)
+
+    trained, loaded = model(), model()
+    assert not training.pretrain_or_load_critic(trained, in_process / "cache", "d", 0)
+    assert training.pretrain_or_load_critic(loaded, in_process / "cache", "d", 0)
+    names = trained._critic_optimizer_names()
+    assert names
+    for name in names:
+        ours, theirs = recursive_getattr(loaded, name).state_dict(), recursive_getattr(trained, name).state_dict()
+        assert ours["state"], f"{name} holds no Adam moments"
+        assert ours["state"].keys() == theirs["state"].keys()
+        for key, moments in theirs["state"].items():
+            assert all(th.equal(ours["state"][key][k], v) for k, v in moments.items() if isinstance(v, th.Tensor))
+
+    # An older cache file (weights alone) still loads, with fresh optimizers.
+    (path,) = (in_process / "cache").glob("*.pt")
+    th.save(th.load(path, weights_only=True)["policy"], path)
+    older = model()
+    assert training.pretrain_or_load_critic(older, in_process / "cache", "d", 0)
+    assert not recursive_getattr(older, names[0]).state_dict()["state"]
+    ours, theirs = older.policy.state_dict(), trained.policy.state_dict()
+    assert all(th.equal(ours[k], theirs[k]) for k in ours if k.startswith("critic."))

@@ -188,6 +188,7 @@ def pretrain_or_load_critic(
     steps it took are stored beside it (``<name>.json``): a run that loads it is charged those seconds.
     """
     import torch as th
+    from stable_baselines3.common.save_util import recursive_getattr
 
     timed = clock is not None and critic_cpu_s is not None
     path = Path(cache_dir) / f"{critic_key(model, dataset_id, seed, critic_cpu_s if timed else None)}.pt"
@@ -200,10 +201,15 @@ def pretrain_or_load_critic(
         time.sleep(5.0)
     if path.exists():
         state = th.load(path, map_location=model.device, weights_only=True)
-        missing = set(keys) - set(state)
+        # Since the critic's optimizers are cached with it: {"policy": weights, "optimizers": states}; a file of
+        # weights alone is an older cache's, whose runs fine-tune with fresh Adam moments.
+        weights, optimizers = (state["policy"], state["optimizers"]) if "optimizers" in state else (state, {})
+        missing = set(keys) - set(weights)
         if missing:
             raise ValueError(f"The cached critic {path} lacks {sorted(missing)[:3]}; delete it to retrain it.")
-        model.policy.load_state_dict({k: state[k] for k in keys}, strict=False)
+        model.policy.load_state_dict({k: weights[k] for k in keys}, strict=False)
+        for name, optimizer_state in optimizers.items():
+            recursive_getattr(model, name).load_state_dict(optimizer_state)
         if clock is not None and critic_cpu_s is not None:
             record = json.loads(spent.read_text())
             clock.charge(record["cpu_s"])
@@ -224,9 +230,8 @@ def pretrain_or_load_critic(
                 _load_partial_critic(model, partial)
             model.pretrain_critic(checkpoint=lambda m: _save_partial_critic(m, partial, keys),
                                   checkpoint_every=max(1, model.critic_steps // 20))  # fmt: skip
-        own = model.policy.state_dict()
         # Written under another name and renamed, so that a run interrupted while writing leaves no half file.
-        th.save({k: own[k].detach().clone() for k in keys}, f"{path}.tmp")
+        th.save(_critic_state(model, keys), f"{path}.tmp")
         os.replace(f"{path}.tmp", path)
         partial.unlink(missing_ok=True)
     finally:
@@ -234,16 +239,27 @@ def pretrain_or_load_critic(
     return False
 
 
+def _critic_state(model: Any, keys: list[str]) -> dict[str, Any]:
+    """
+    The critic's weights (targets and high-level policy included) and its optimizers' states: a run that loads a
+    cached critic fine-tunes it online from the Adam moments that a run pretraining it itself has.
+    """
+    from stable_baselines3.common.save_util import recursive_getattr
+
+    own = model.policy.state_dict()
+    return {
+        "policy": {k: own[k].detach().clone() for k in keys},
+        "optimizers": {name: recursive_getattr(model, name).state_dict() for name in model._critic_optimizer_names()},
+    }
+
+
 def _save_partial_critic(model: Any, path: Path, keys: list[str]) -> None:
     # The critic's weights (targets and high-level policy included), its optimizers, its step and its random
     # state: what pretrain_critic needs to go on exactly.
     import torch as th
-    from stable_baselines3.common.save_util import recursive_getattr
 
-    own = model.policy.state_dict()
     state = {
-        "policy": {k: own[k].detach().clone() for k in keys},
-        "optimizers": {name: recursive_getattr(model, name).state_dict() for name in model._critic_optimizer_names()},
+        **_critic_state(model, keys),
         "steps": int(model._critic_num_timesteps),
         "rng": model._get_rng_state(),
     }

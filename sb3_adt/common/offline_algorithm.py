@@ -197,6 +197,9 @@ class OfflineAlgorithm(OnlineFineTuning, OfflineTrainingLoop):
             )
         return self.policy_aliases[policy_name]  # type: ignore[return-value]
 
+    #: Whether the algorithm's loss trains a stochastic low level (``policy_kwargs=dict(stochastic=True)``).
+    _trains_stochastic_policy: ClassVar[bool] = False
+
     def _policy_kwargs(self) -> dict[str, Any]:
         """Arguments the algorithm passes to its policy besides ``policy_kwargs``."""
         return dict(context_len=self.context_len, max_timestep=getattr(self, "max_timestep", 1000))
@@ -207,6 +210,10 @@ class OfflineAlgorithm(OnlineFineTuning, OfflineTrainingLoop):
                 f"{type(self).__name__} needs a dataset: pass dataset='<minari id>' or a minari.MinariDataset "
                 f"(to use a trained model, {type(self).__name__}.load(path) needs none)."
             )
+        if "stochastic" in self.policy_kwargs:
+            # The low level's loss is the algorithm's: a Gaussian head that no loss trains would sample noise.
+            where = "pass DT(stochastic=True)" if self._trains_stochastic_policy else "only DT trains one"
+            raise ValueError(f"policy_kwargs=dict(stochastic=...) is not how a stochastic low level is set: {where}.")
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         self.policy = self.policy_class(

@@ -405,9 +405,11 @@ class OnlineFineTuning(OfflineTrainingLoop):
         """One step of every env; completed episodes go into the buffer. Returns the envs whose episode ended."""
         env, n = rollout.env, rollout.env.num_envs
         # The policy's predict is the model's (DT's adds only a warning when no rewards are given).
+        # A stochastic low level (Online DT's) explores by sampling itself, as Online DT does.
+        deterministic = not getattr(self.policy.transformer, "stochastic", False)
         actions, context = self.policy.predict(
-            rollout.observations, state=rollout.context, episode_start=rollout.episode_starts, deterministic=True,
-            rewards=rollout.rewards,
+            rollout.observations, state=rollout.context, episode_start=rollout.episode_starts,
+            deterministic=deterministic, rewards=rollout.rewards,
         )  # fmt: skip
         actions = np.asarray(actions).reshape(n, -1)
         if isinstance(context, TransformerContext):

@@ -63,6 +63,8 @@ class HierarchicalTransformerPolicy(BasePolicy):
         :class:`~sb3_adt.common.transformer.CausalTransformer`)
     :param timestep_embedding: whether the tokens add a learned timestep embedding (see
         :class:`~sb3_adt.common.transformer.CausalTransformer`)
+    :param stochastic: a tanh-squashed Gaussian low level (see :class:`~sb3_adt.common.transformer.CausalTransformer`):
+        only DT trains one (``DT(stochastic=True)``, Online DT's policy)
     """
 
     #: Run ``predict``'s full-window steps as a traced graph (same actions, faster); False: always eager.
@@ -87,6 +89,7 @@ class HierarchicalTransformerPolicy(BasePolicy):
         embedding_norm: bool = True,
         context_actions: bool = True,
         timestep_embedding: bool = True,
+        stochastic: bool = False,
     ) -> None:
         check_range("weight_decay", weight_decay, 0.0)
         super().__init__(observation_space, action_space, squash_output=True)
@@ -112,12 +115,13 @@ class HierarchicalTransformerPolicy(BasePolicy):
             embedding_norm=embedding_norm,
             context_actions=context_actions,
             timestep_embedding=timestep_embedding,
+            stochastic=stochastic,
         )
         self._arch: dict[str, Any] = dict(
             d_model=d_model, n_layers=n_layers, n_heads=n_heads, context_len=context_len, max_timestep=max_timestep,
             dropout=dropout, tokens_per_step=tokens_per_step, weight_decay=weight_decay, critic_kwargs=critic_kwargs,
             state_keys=self.state_keys, embedding_norm=embedding_norm, optimizer_class=optimizer_class,
-            context_actions=context_actions, timestep_embedding=timestep_embedding,
+            context_actions=context_actions, timestep_embedding=timestep_embedding, stochastic=stochastic,
         )  # fmt: skip
         self.optimizer = make_optimizer(
             optimizer_class, self.transformer.parameters(), lr=lr_schedule(1), weight_decay=weight_decay
@@ -358,7 +362,8 @@ class HierarchicalTransformerPolicy(BasePolicy):
             Like RecurrentPPO's LSTM state, it must be passed back: ``action, _ = model.predict(obs)`` in a loop
             acts with a context of one step, which a warning says once per policy.
         :param episode_start: per env, whether ``observation`` starts a new episode (its context is cleared)
-        :param deterministic: unused, the low-level policy is deterministic
+        :param deterministic: the action ``tanh(mean)``; False samples a stochastic transformer's policy (DT's
+            ``stochastic=True``) from torch's generator, and changes nothing for a deterministic one
         :param rewards: per env, the reward received since the previous call; read only by prompts with
             ``uses_rewards`` (DT's return-to-go, decremented by it), ignored at an episode start; None counts as 0
         :return: the actions and the new context (the given one is never changed)
@@ -381,7 +386,8 @@ class HierarchicalTransformerPolicy(BasePolicy):
             self.set_training_mode(False)
         # Past the first K steps every window is full, and the same step runs as one traced graph, with the same
         # actions bit for bit (checked when it is traced) and a third less time (BENCHMARKS.md).
-        full = self.traced_predict and bool((lengths == self.context_len).all())
+        sampling = not deterministic and getattr(self.transformer, "stochastic", False)  # IQL's MLP actor has none
+        full = self.traced_predict and not sampling and bool((lengths == self.context_len).all())
         graph_inputs: tuple[th.Tensor, ...] = ()
         if full:
             received = np.zeros(n, np.float32) if rewards is None else self._per_env(rewards, n, "rewards", np.float32)
@@ -410,8 +416,9 @@ class HierarchicalTransformerPolicy(BasePolicy):
                 new_prompt = th.where(th.as_tensor(going, device=device)[:, None], decremented, new_prompt)
             item = th.cat([new_prompt, new_state, new_state.new_zeros(n, self.action_dim)], dim=-1)
             window, timesteps, positions = self._advance(ctx, item, lengths, steps)
+            sample = (th.randn(n, self.action_dim, device=device),) if sampling else ()
             scaled = self.transformer.predict_last(
-                window[..., :p], window[..., p : p + s], window[..., p + s :], timesteps, positions
+                window[..., :p], window[..., p : p + s], window[..., p + s :], timesteps, positions, *sample
             )
             # The window is this call's own tensor, so writing the action in place leaves the caller's state alone.
             window[np.arange(n), positions, p + s :] = scaled

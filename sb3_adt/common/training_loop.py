@@ -246,8 +246,7 @@ class OfflineTrainingLoop(BaseAlgorithm):
         assert sampler is not None
         self.policy.set_training_mode(True)
         batch = sampler.sample(self.batch_size)
-        loss_fn = self._compiled_actor_loss or actor_loss
-        loss = loss_fn(self.policy.transformer, batch, self.device.type, self.bf16_enabled, self.self_normalize_weights)
+        loss, logs = self._actor_objective(batch)
         lr = self._update_learning_rate_warmup()
         self.policy.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -255,7 +254,13 @@ class OfflineTrainingLoop(BaseAlgorithm):
             th.nn.utils.clip_grad_norm_(self.policy.transformer.parameters(), self.max_grad_norm, foreach=True)
         self.policy.optimizer.step()
         self._n_updates += 1
-        return {"actor_loss": loss.detach(), "learning_rate": lr}
+        return {"actor_loss": loss.detach(), "learning_rate": lr, **logs}
+
+    def _actor_objective(self, batch: Any) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+        """The low-level loss of a batch (the weighted regression, compiled while a compiled run lasts) and logs."""
+        loss_fn = self._compiled_actor_loss or actor_loss
+        transformer = self.policy.transformer
+        return loss_fn(transformer, batch, self.device.type, self.bf16_enabled, self.self_normalize_weights), {}
 
     def _setup_learn(
         self,

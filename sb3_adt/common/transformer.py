@@ -102,7 +102,12 @@ class CausalTransformer(nn.Module):
     :param timestep_embedding: whether each token adds the learned embedding of its episode timestep. False leaves
         the tokens without time (causal attention still orders them): on data whose timesteps tell its behaviour
         policies apart (a replay buffer's early, short episodes), the embedding lets the policy act by the clock
+    :param stochastic: a second head, the log standard deviation of a tanh-squashed Gaussian whose mean is the
+        action head's (Online DT's policy, :meth:`distribution`); the deterministic action stays ``tanh(mean)``
     """
+
+    #: The bounds of the stochastic head's log standard deviation (Online DT's).
+    LOG_STD_BOUNDS = (-5.0, 2.0)
 
     def __init__(
         self,
@@ -119,6 +124,7 @@ class CausalTransformer(nn.Module):
         embedding_norm: bool = True,
         context_actions: bool = True,
         timestep_embedding: bool = True,
+        stochastic: bool = False,
     ) -> None:
         super().__init__()
         check_int("state_dim", state_dim, 1)
@@ -154,6 +160,8 @@ class CausalTransformer(nn.Module):
         self.blocks = nn.Sequential(*[Block(d_model, n_heads, dropout) for _ in range(n_layers)])
         self.ln_f = nn.LayerNorm(d_model)
         self.action_head = nn.Linear(d_model, action_dim)
+        self.stochastic = stochastic
+        self.log_std_head = nn.Linear(d_model, action_dim) if stochastic else None
         self.apply(self._init_weights)
 
     @staticmethod
@@ -190,6 +198,11 @@ class CausalTransformer(nn.Module):
         :param timesteps: (B, T) long
         :return: predicted actions in [-1, 1], (B, T, action_dim)
         """
+        return th.tanh(self.action_head(self._state_features(prompts, states, actions, timesteps)))
+
+    def _state_features(
+        self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor
+    ) -> th.Tensor:
         n = self.tokens_per_step
         x = self.drop(self.embed(prompts, states, actions, timesteps))
         *blocks, last = self.blocks
@@ -198,10 +211,36 @@ class CausalTransformer(nn.Module):
         # Actions are read from the state tokens only, so the last block computes its queries, attention and MLP
         # for those (keys and values for every token): about 14% fewer multiply-adds, the same outputs.
         state_pos = th.arange(n - 2, x.shape[1], n, device=x.device)
-        return th.tanh(self.action_head(self.ln_f(last(x, state_pos))))
+        return self.ln_f(last(x, state_pos))
+
+    def _log_std(self, features: th.Tensor) -> th.Tensor:
+        assert self.log_std_head is not None
+        low, high = self.LOG_STD_BOUNDS
+        return low + 0.5 * (high - low) * (th.tanh(self.log_std_head(features)) + 1.0)
+
+    def distribution(
+        self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """
+        The stochastic policy at every state token: the mean and the log standard deviation (bounded smoothly to
+        :attr:`LOG_STD_BOUNDS`) of the Gaussian whose samples, through ``tanh``, are the actions. Needs
+        ``stochastic``.
+
+        :return: mean and log standard deviation before the squashing, each (B, T, action_dim)
+        """
+        if self.log_std_head is None:
+            raise RuntimeError("distribution() needs a stochastic transformer (CausalTransformer(stochastic=True)).")
+        features = self._state_features(prompts, states, actions, timesteps)
+        return self.action_head(features), self._log_std(features)
 
     def predict_last(
-        self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor, positions: np.ndarray
+        self,
+        prompts: th.Tensor,
+        states: th.Tensor,
+        actions: th.Tensor,
+        timesteps: th.Tensor,
+        positions: np.ndarray,
+        noise: th.Tensor | None = None,
     ) -> th.Tensor:
         """
         Inference fast path: the action of row ``i`` at window position ``positions[i]``, the same action as
@@ -218,6 +257,8 @@ class CausalTransformer(nn.Module):
         :param actions: (B, T, action_dim)
         :param timesteps: (B, T) long
         :param positions: (B,) host integers in ``[0, T)``; on the host so that cutting the window needs no device sync
+        :param noise: (B, action_dim) standard normal draws: the action is then a sample of the stochastic policy,
+            ``tanh(mean + std * noise)`` (None: ``tanh(mean)``)
         :return: predicted actions in [-1, 1], (B, action_dim)
         """
         if self.training:
@@ -225,10 +266,16 @@ class CausalTransformer(nn.Module):
         positions = np.asarray(positions)
         t = int(positions.max()) + 1
         at = th.as_tensor(positions, device=states.device)
-        return self.predict_at(prompts[:, :t], states[:, :t], actions[:, :t], timesteps[:, :t], at)
+        return self.predict_at(prompts[:, :t], states[:, :t], actions[:, :t], timesteps[:, :t], at, noise)
 
     def predict_at(
-        self, prompts: th.Tensor, states: th.Tensor, actions: th.Tensor, timesteps: th.Tensor, positions: th.Tensor
+        self,
+        prompts: th.Tensor,
+        states: th.Tensor,
+        actions: th.Tensor,
+        timesteps: th.Tensor,
+        positions: th.Tensor,
+        noise: th.Tensor | None = None,
     ) -> th.Tensor:
         """
         :meth:`predict_last` with ``positions`` a tensor and the whole window kept: no shape depends on a value,
@@ -236,6 +283,7 @@ class CausalTransformer(nn.Module):
         by causal attention, so the action is the same as with the window cut.
 
         :param positions: (B,) long tensor of window positions in ``[0, T)``
+        :param noise: see :meth:`predict_last`
         :return: predicted actions in [-1, 1], (B, action_dim)
         """
         n = self.tokens_per_step
@@ -244,4 +292,10 @@ class CausalTransformer(nn.Module):
         for block in blocks:
             x = block(x)
         query = (n * positions + n - 2)[:, None]
-        return th.tanh(self.action_head(self.ln_f(last(x, query)[:, 0])))
+        features = self.ln_f(last(x, query)[:, 0])
+        mean = self.action_head(features)
+        if noise is not None:
+            if self.log_std_head is None:
+                raise RuntimeError("Sampled actions need a stochastic transformer (CausalTransformer(stochastic=True))")
+            mean = mean + self._log_std(features).exp() * noise
+        return th.tanh(mean)

@@ -13,6 +13,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
 from sb3_adt.common.context import TransformerContext
 from sb3_adt.common.datasets import OfflineData
+from sb3_adt.common.losses import squashed_gaussian_terms
 from sb3_adt.common.offline_algorithm import OfflineAlgorithm
 from sb3_adt.common.validation import check_finite, check_positive
 from sb3_adt.dt.policies import DTPolicy
@@ -60,6 +61,13 @@ class DT(OfflineAlgorithm):
     :param compile: ``torch.compile`` the training steps' forward passes and losses: ``True``, ``False`` or ``"auto"``
         (see :class:`~sb3_adt.common.offline_algorithm.OfflineAlgorithm`)
     :param segment_anchor: ``"start"`` or ``"end"``: whether the step drawn uniformly starts or ends a segment
+    :param stochastic: Online DT's policy (Zheng et al., 2022) in place of DT's deterministic one: a tanh-squashed
+        Gaussian trained on the likelihood of the data's actions plus a tuned entropy bonus
+        (:func:`~sb3_adt.common.losses.squashed_gaussian_terms`); ``predict(deterministic=False)`` and
+        ``learn_online`` sample it, ``deterministic=True`` (evaluation) acts with ``tanh(mean)``
+    :param target_entropy: the entropy the temperature is tuned towards (None: ``-action_dim``, Online DT's)
+    :param init_temperature: the entropy bonus's temperature at the start (0.1, Online DT's)
+    :param temperature_learning_rate: Adam's learning rate of the log temperature (1e-4, Online DT's)
     :param download: download a dataset id that is not present locally
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy on creation
@@ -78,6 +86,12 @@ class DT(OfflineAlgorithm):
         "MultiInputPolicy": DTPolicy,
     }
     policy: DTPolicy
+    _trains_stochastic_policy = True
+    # Class defaults for zips saved before Online DT's policy.
+    stochastic: bool = False
+    target_entropy: float | None = None
+    log_temperature: th.Tensor
+    temperature_optimizer: th.optim.Optimizer
     _refused_arguments: ClassVar[dict[str, str]] = {
         name: "DT has no critic to pretrain (its prompt is the return-to-go). Use VADT for a critic's value prompt."
         for name in ("critic_steps", "critic_batch_size", "reward_scale", "reward_shift")
@@ -98,6 +112,10 @@ class DT(OfflineAlgorithm):
         bf16: bool | Literal["auto"] = False,
         compile: bool | Literal["auto"] = False,
         segment_anchor: Literal["start", "end", "mixed"] = "start",
+        stochastic: bool = False,
+        target_entropy: float | None = None,
+        init_temperature: float = 0.1,
+        temperature_learning_rate: float = 1e-4,
         download: bool = False,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -109,6 +127,14 @@ class DT(OfflineAlgorithm):
         if target_return is not None:
             check_finite("target_return", target_return)
         check_positive("return_scale", return_scale)
+        if not isinstance(stochastic, (bool, np.bool_)):
+            raise ValueError(f"stochastic must be True or False, got {stochastic!r}")
+        if target_entropy is not None:
+            check_finite("target_entropy", target_entropy)
+        check_positive("init_temperature", init_temperature)
+        check_positive("temperature_learning_rate", temperature_learning_rate)
+        self.stochastic, self.init_temperature = stochastic, init_temperature
+        self.target_entropy, self.temperature_learning_rate = target_entropy, temperature_learning_rate
         self.target_return = target_return
         self.return_scale = return_scale
         self._returns_to_go: np.ndarray | None = None
@@ -127,7 +153,40 @@ class DT(OfflineAlgorithm):
 
     def _policy_kwargs(self) -> dict[str, Any]:
         target = 0.0 if self.target_return is None else float(self.target_return)
-        return {**super()._policy_kwargs(), "target_return": target, "return_scale": self.return_scale}
+        kwargs = {**super()._policy_kwargs(), "target_return": target, "return_scale": self.return_scale}
+        return {**kwargs, "stochastic": True} if self.stochastic else kwargs
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        if self.stochastic:
+            if self.target_entropy is None:
+                self.target_entropy = -float(self.policy.action_dim)
+            # The entropy bonus's temperature, learned on its own (SAC's ent_coef, Online DT's temperature).
+            log_temperature = float(np.log(self.init_temperature))
+            self.log_temperature = th.tensor(log_temperature, device=self.device, requires_grad=True)
+            self.temperature_optimizer = th.optim.Adam([self.log_temperature], lr=self.temperature_learning_rate)
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()
+        if self.stochastic:
+            return [*state_dicts, "temperature_optimizer"], [*variables, "log_temperature"]
+        return state_dicts, variables
+
+    def _actor_objective(self, batch: Any) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+        if not self.stochastic:
+            return super()._actor_objective(batch)
+        transformer = self.policy.transformer
+        with th.autocast(device_type=self.device.type, dtype=th.bfloat16, enabled=self.bf16_enabled):
+            mean, log_std = transformer.distribution(batch.prompts, batch.states, batch.actions, batch.timesteps)
+        nll, entropy = squashed_gaussian_terms(mean.float(), log_std.float(), batch.actions, batch.masks)
+        temperature = self.log_temperature.exp()
+        # The dual step of Online DT: the temperature rises while the entropy is below its target, falls above it.
+        assert self.target_entropy is not None
+        self.temperature_optimizer.zero_grad(set_to_none=True)
+        (temperature * (entropy.detach() - self.target_entropy)).backward()
+        self.temperature_optimizer.step()
+        logs = {"nll": nll.detach(), "entropy": entropy.detach(), "temperature": temperature.detach()}
+        return nll - temperature.detach() * entropy, logs
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_returns_to_go", "_warned_no_rewards"]
@@ -164,7 +223,8 @@ class DT(OfflineAlgorithm):
         :param observation: the input observation(s)
         :param state: the context returned by the previous call (None at the start)
         :param episode_start: per env, whether ``observation`` starts a new episode
-        :param deterministic: unused, the policy is deterministic
+        :param deterministic: ``tanh(mean)``; False samples a ``stochastic`` DT (SB3's default, as for PPO) and
+            changes nothing for a deterministic one
         :param rewards: per env, the reward received since the previous call (the last ``env.step``'s reward)
         :return: the actions and the new context
         """

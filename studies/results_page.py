@@ -26,6 +26,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 PAGE = ROOT / "RESULTS.md"
 CHART = ROOT / "docs" / "results" / "headline.png"
+#: The per-row pictures of the cpu-time section, beside the headline's.
+CPU_CURVES = "cpu_time_{dataset}.png"
 REFERENCES = ROOT / "benchmark_results" / "references.json"
 START, END = "<!-- generated: python studies/results_page.py -->", "<!-- /generated -->"
 
@@ -283,7 +285,27 @@ def cpu_time_table(references: dict[str, Any]) -> list[str]:
                 critic_minutes = np.mean([r.critic_cpu_s for r in mine]) / 60
                 critic = f"{int(np.mean([r.critic_steps for r in mine])):,} ({critic_minutes:.1f})"
             lines.append(f"| {dataset} | {algorithm} | {len(mine)} | {at} | {steps:,} | {critic} |")
+    lines += ["", "Score against CPU-minutes, a picture per row (the mean over the seeds, its min-max band):", ""]
+    for dataset in dict.fromkeys(r.dataset for r in sorted(runs, key=lambda r: list(ROWS).index(r.dataset))):
+        lines.append(f"![{dataset} at equal CPU time](docs/results/{CPU_CURVES.format(dataset=dataset)})")
     return [*lines, ""]
+
+
+def draw_cpu_curves(references: dict[str, Any]) -> None:
+    """The per-row pictures of the ``cpu-time`` section (:func:`sb3_adt.plots.plot_cpu_curves`), normalized."""
+    import dataclasses
+
+    from sb3_adt.benchmark.runner import load_results
+    from sb3_adt.plots import plot_cpu_curves
+
+    folder = ROOT / "benchmark_results" / "cpu-time"
+    runs = [r for r in load_results(folder) if r.error is None] if folder.exists() else []
+    rows = [{**dataclasses.asdict(r), "normalized": list(normalize(r.mean_returns, references[r.dataset_id]))}
+            for r in runs]  # fmt: skip
+    for dataset in {r["dataset"] for r in rows}:
+        path = CHART.parent / CPU_CURVES.format(dataset=dataset)
+        fig = plot_cpu_curves(rows, dataset, path, title=f"{dataset}: normalized score at equal CPU time")
+        fig.clf()
 
 
 def findings(table: dict[str, dict[str, Any]]) -> list[str]:
@@ -380,6 +402,7 @@ def main() -> int:
         return 0 if same else 1
     PAGE.write_text(text.replace(current_block(text), block) if START in text else block + "\n" + text)
     draw(table)
+    draw_cpu_curves(json.loads(REFERENCES.read_text()))
     return 0
 
 

@@ -65,6 +65,8 @@ def test_the_latest_complete_checkpoint_is_taken(d_only, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["online_40_steps", "online_60_steps"]
     (tmp_path / "online_90_steps").mkdir()  # a folder without its files (a kill while writing leaves none)
     assert latest_checkpoint(tmp_path) == tmp_path / "online_60_steps"
+    resumed = VADT.resume_online(tmp_path, env=envs(0))  # the zip's dataset id, found locally
+    assert resumed.data.fingerprint() == d_only.fingerprint() and resumed.num_timesteps == 60
     with pytest.raises(FileNotFoundError, match="OnlineCheckpointCallback"):
         latest_checkpoint(tmp_path / "online_90_steps")
 
@@ -78,6 +80,17 @@ class UnseededNoise(gym.Wrapper):
 
     def step(self, action):
         return self.env.step(np.clip(action + self.noise.normal(0, 0.3, np.shape(action)), -1, 1))
+
+
+def test_an_env_whose_monitor_refuses_early_resets_is_not_seeded():
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
+
+    from sb3_adt.common.online_rollout import seedable
+
+    assert seedable(envs(0))
+    assert not seedable(DummyVecEnv([lambda: Monitor(gym.make(STITCH_ENV_ID), allow_early_resets=False)]))
+    assert not seedable(VecFrameStack(envs(0), 2))
 
 
 def test_an_env_that_replays_otherwise_starts_a_new_episode_with_a_warning(d_only, tmp_path):

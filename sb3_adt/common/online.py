@@ -347,6 +347,8 @@ class OnlineFineTuning(OfflineTrainingLoop):
         folder = latest_checkpoint(path)
         state = read_run_state(folder)
         model = cls.load(folder / MODEL_FILE, env=env, device=device, dataset=dataset)
+        if dataset is None and model.dataset_id is not None:
+            model.set_dataset(model.dataset_id)  # a dataset id that is not local is an error that says so
         model.load_replay_buffer(folder / BUFFER_FILE)
         model._run_online(
             *prepare_resume(model, state, callback, progress_bar, tb_log_name or f"{cls.__name__}_online")

@@ -58,14 +58,20 @@ def rollout_base_seed(seed: int | None, num_timesteps: int) -> int:
 def seedable(env: VecEnv) -> bool:
     """
     Whether the envs inside ``env`` can be reset with a seed and stepped one at a time, their observations reaching
-    the policy as they leave the env: a DummyVecEnv or a SubprocVecEnv, under VecMonitor or VecCheckNan at most.
-    A wrapper that changes observations (frame stacking, say) would see none of those resets and steps.
+    the policy as they leave the env: a DummyVecEnv or a SubprocVecEnv, under VecMonitor or VecCheckNan at most,
+    whose envs' Monitor (if any) allows early resets. A wrapper that changes observations (frame stacking, say)
+    would see none of those resets and steps.
     """
     while isinstance(env, VecEnvWrapper):
         if not isinstance(env, (VecMonitor, VecCheckNan)):
             return False
         env = env.venv
-    return isinstance(env, (DummyVecEnv, SubprocVecEnv))
+    if not isinstance(env, (DummyVecEnv, SubprocVecEnv)):
+        return False
+    try:  # a Monitor that refuses early resets would refuse the seeded reset that follows the VecEnv's own
+        return all(env.get_attr("allow_early_resets"))
+    except AttributeError:
+        return True
 
 
 def _set_row(observations: Any, i: int, value: Any) -> None:

@@ -12,6 +12,7 @@ import os
 import time
 import warnings
 from collections import deque
+from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import minari
@@ -74,6 +75,8 @@ class OnlineFineTuning(OfflineTrainingLoop):
     # The samplers of the learn_online that runs (None between calls).
     _online_trainer: OnlineTrainer | None = None
     # Declared for the type checker; set by OfflineAlgorithm.
+    dataset_id: str | None
+    set_dataset: Callable[[str], None]
     critic_batch_size: int
     context_len: int
     segment_anchor: str

@@ -89,8 +89,10 @@ def test_iql_takes_the_critic_that_vadt_trained_on_the_same_data_and_seed(smoke_
     results = {r.algorithm: r for r in _run(out)}
     assert not results["vadt"].critic_cached and results["iql"].critic_cached
     (cached,) = list((out / "critics").glob("*.pt"))
-    state = th.load(cached)
-    assert any(k.startswith("critic.q_nets") for k in state) and "state_mean" in "".join(state)
+    state = th.load(cached, weights_only=True)
+    weights = state["policy"]
+    assert any(k.startswith("critic.q_nets") for k in weights) and "state_mean" in "".join(weights)
+    assert set(state["optimizers"]) == {"policy.critic.q_optimizer", "policy.critic.v_optimizer"}
     # Another critic setting is another critic.
     from sb3_adt import IQL, VADT
     from sb3_adt.benchmark.suites import load_offline_data

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import os
 import pathlib
-import pickle
 import re
 import shutil
 import uuid
@@ -27,6 +26,7 @@ from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback, ProgressBarCallback
 from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_adt.common import callbacks, save_util
@@ -146,10 +146,7 @@ def write_checkpoint(model: Any, folder: str | os.PathLike) -> pathlib.Path:
             "ep_info_buffer": model.ep_info_buffer,
             "ep_success_buffer": model.ep_success_buffer,
         }
-        with open(partial / RUN_FILE, "wb") as file:
-            pickle.dump(state, file)
-            file.flush()
-            os.fsync(file.fileno())
+        save_to_pkl(partial / RUN_FILE, state)
         if folder.exists():
             shutil.rmtree(folder)
         os.rename(partial, folder)
@@ -182,9 +179,8 @@ def latest_checkpoint(path: str | os.PathLike) -> pathlib.Path:
 
 
 def read_run_state(folder: pathlib.Path) -> dict[str, Any]:
-    """The ``run.pkl`` of a checkpoint folder."""
-    with open(folder / RUN_FILE, "rb") as file:
-        return pickle.load(file)
+    """The ``run.pkl`` of a checkpoint folder: a pickle, as the replay buffer's (load only checkpoints you trust)."""
+    return load_from_pkl(folder / RUN_FILE)
 
 
 class OnlineCheckpointCallback(BaseCallback):

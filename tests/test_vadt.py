@@ -171,6 +171,7 @@ def test_bad_arguments_are_refused(pendulum_dataset):
         VADT()
 
 
+@pytest.mark.slow  # a learning test of about a minute; the default run keeps DT's and the smaller ones
 def test_vadt_stitches_where_behavior_cloning_of_the_same_data_cannot(minari_root):
     """
     The learning signal, on the paper's stitching task: from start a the data holds a -> b -> c (0.1 per step at c)

@@ -41,12 +41,11 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_adt import VADT
-from sb3_adt.benchmark.suites import SUITES, load_offline_data
-from sb3_adt.benchmark.training import build_kwargs
 from sb3_adt.common.losses import awr_weights
 
 sys.path.insert(0, str(Path(__file__).parent))
 from online_finetune import score  # noqa: E402
+from online_stitch_drift import offline_stitch_model  # noqa: E402
 
 ENV = "sb3_adt/Stitch-v0"
 DESIGNS = ("batch", "frozen", "interval")
@@ -173,17 +172,11 @@ def main(argv: list[str] | None = None) -> None:
         print(table(json.loads((args.out / f"seed_{args.seed}" / "results.json").read_text())))
         return
     th.set_num_threads(1)
-    suite, spec = SUITES["quick"], SUITES["quick"].datasets["stitch"]
-    data, _, _ = load_offline_data(spec)
     folder = args.out / f"seed_{args.seed}"
-    folder.mkdir(parents=True, exist_ok=True)
     path, zip_path = folder / "results.json", folder / "offline.zip"
     results: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
-    if not zip_path.exists():
-        model = VADT(dataset=data, env=make_vec_env(ENV, n_envs=1, seed=args.seed),
-                     **build_kwargs(suite, "vadt", spec, args.seed))  # fmt: skip
-        model.learn(suite.steps)
-        model.save(zip_path)
+    data, model = offline_stitch_model(folder, args.seed)
+    if model is not None:
         results["offline"] = {"score": score(model, ENV, 10, args.seed)}
         path.write_text(json.dumps(results, indent=1))
     for design in args.designs:

@@ -70,6 +70,22 @@ def episode(model: VADT, seed: int) -> list[dict[str, Any]]:
     return rows
 
 
+def offline_stitch_model(folder: Path, seed: int) -> tuple[Any, VADT | None]:
+    """
+    The quick suite's stitch data, and V-ADT trained on it at the quick suite's settings and saved as
+    ``folder/offline.zip``; None in its place when that zip is already there (a rerun goes on from it).
+    """
+    suite, spec = SUITES["quick"], SUITES["quick"].datasets["stitch"]
+    data, _, _ = load_offline_data(spec)
+    folder.mkdir(parents=True, exist_ok=True)
+    if (folder / "offline.zip").exists():
+        return data, None
+    model = VADT(dataset=data, env=make_vec_env(ENV, n_envs=1, seed=seed), **build_kwargs(suite, "vadt", spec, seed))
+    model.learn(suite.steps)
+    model.save(folder / "offline.zip")
+    return data, model
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seed", type=int, default=0)
@@ -78,17 +94,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmark_results/online/stitch-drift"))
     args = parser.parse_args(argv)
     th.set_num_threads(1)
-    suite, spec = SUITES["quick"], SUITES["quick"].datasets["stitch"]
-    data, _, _ = load_offline_data(spec)
     folder = args.out / f"seed_{args.seed}"
-    folder.mkdir(parents=True, exist_ok=True)
     path, zip_path = folder / "results.json", folder / "offline.zip"
     results: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
-    if not zip_path.exists():
-        model = VADT(dataset=data, env=make_vec_env(ENV, n_envs=1, seed=args.seed),
-                     **build_kwargs(suite, "vadt", spec, args.seed))  # fmt: skip
-        model.learn(suite.steps)
-        model.save(zip_path)
+    data, model = offline_stitch_model(folder, args.seed)
+    if model is not None:
         results["offline"] = {"score": score(model, ENV, 10, args.seed), "episode": episode(model, args.seed)}
     for variant in args.variants:
         if variant in results:

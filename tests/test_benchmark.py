@@ -15,22 +15,26 @@ from sb3_adt.benchmark.runner import RunResult, build_kwargs
 from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, algorithm_applies, import_object
 
 
-def test_every_algorithm_gets_arguments_its_class_accepts():
+def assert_arguments_accepted(name, spec):
+    """Every argument a suite gives algorithm ``name`` is a constructor argument of its class (or a base's)."""
     import inspect
 
+    cls = import_object(spec.path)
+    accepted = set()
+    for klass in cls.__mro__:
+        if "__init__" in klass.__dict__:
+            accepted |= set(inspect.signature(klass.__init__).parameters)
+    for suite in SUITES.values():
+        for dataset in suite.datasets.values():
+            if algorithm_applies(name, dataset):
+                unknown = set(build_kwargs(suite, name, dataset, 0)) - accepted
+                assert not unknown, (name, unknown)
+
+
+def test_every_algorithm_gets_arguments_its_class_accepts():
     for name, spec in ALGORITHMS.items():
-        if spec.peer:  # a function of sb3_adt.benchmark.peers, given the settings as a dict
-            continue
-        cls = import_object(spec.path)
-        accepted = set()
-        for klass in cls.__mro__:
-            if "__init__" in klass.__dict__:
-                accepted |= set(inspect.signature(klass.__init__).parameters)
-        for suite in SUITES.values():
-            for dataset in suite.datasets.values():
-                if algorithm_applies(name, dataset):
-                    unknown = set(build_kwargs(suite, name, dataset, 0)) - accepted
-                    assert not unknown, (name, unknown)
+        if not spec.peer:  # a peer is a function of sb3_adt.benchmark.peers, given the settings as a dict
+            assert_arguments_accepted(name, spec)
 
 
 def test_markdown_table_mean_and_std_over_seeds():

@@ -4,13 +4,13 @@ each probe is one change from the settings it names, and the runner schedules th
 """
 
 import importlib.util
-import inspect
 import pathlib
 
 import pytest
+from test_benchmark import assert_arguments_accepted
 
 from sb3_adt.benchmark.runner import _schedule_order
-from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, algorithm_applies, import_object
+from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, algorithm_applies
 from sb3_adt.benchmark.training import build_kwargs
 
 STUDY = pathlib.Path(__file__).resolve().parent.parent / "studies" / "probes.py"
@@ -61,16 +61,7 @@ def test_the_package_ships_no_probe_and_register_adds_them_and_their_suites():
 
 def test_every_probe_gets_arguments_its_class_accepts(probes):
     for name, spec in probes.PROBES.items():
-        cls = import_object(spec.path)
-        accepted = set()
-        for klass in cls.__mro__:
-            if "__init__" in klass.__dict__:
-                accepted |= set(inspect.signature(klass.__init__).parameters)
-        for suite in SUITES.values():
-            for dataset in suite.datasets.values():
-                if algorithm_applies(name, dataset):
-                    unknown = set(build_kwargs(suite, name, dataset, 0)) - accepted
-                    assert not unknown, (name, unknown)
+        assert_arguments_accepted(name, spec)
 
 
 def test_the_critics_owners_run_before_their_other_users_probes_included(probes):

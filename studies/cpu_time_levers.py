@@ -45,6 +45,12 @@ LEVERS: dict[str, AlgorithmSpec] = {
     # The transformer's size and context: d_model 64, 2 blocks, context 5 against the paper's 128 / 3 / 20.
     "vadt-small": _lever("vadt", "lever: d_model 64, 2 blocks, context 5", {"context_len": 5}, policy_kwargs=SMALL),
     "dt-small": _lever("dt", "lever: d_model 64, 2 blocks, context 5", {"context_len": 5}, policy_kwargs=SMALL),
+    # The small transformer acting on the current step alone: does the history it sees at the stitch task's shared
+    # middle point (after a, where the data went on to c) keep it from stitching?
+    "vadt-small-ctx1": _lever(
+        "vadt", "lever: d_model 64, 2 blocks, context 1", {"context_len": 1}, policy_kwargs=SMALL
+    ),
+    "gadt-small": _lever("gadt", "lever: d_model 64, 2 blocks, context 5", {"context_len": 5}, policy_kwargs=SMALL),
     # The batch and the learning rate at equal time.
     "vadt-b256": _lever("vadt", "lever: batch 256 and learning rate 4e-4", {"batch_size": 256, "learning_rate": 4e-4}),
     # Segment starts and ends mixed at even odds: drawn ends' gain on walker2d with both ends of every episode trained

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -34,30 +35,52 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import NormalActionNoise
 
-from sb3_adt import IQL, VADT
-from sb3_adt.benchmark.suites import SUITES, load_offline_data
-from sb3_adt.benchmark.training import build_kwargs, pretrain_or_load_critic, reward_scale_of
+from sb3_adt import DT, IQL, VADT
+from sb3_adt.benchmark.critic_cache import pretrain_or_load_critic
+from sb3_adt.benchmark.suites import SUITES, DatasetSpec, load_offline_data
+from sb3_adt.benchmark.training import run_kwargs
 from sb3_adt.common.evaluation import evaluate_policy
 
 #: Each task's suite and dataset in it (the smoke suite's stand-in for a quick check).
 TASKS = {
     "stitch": ("quick", "stitch"),
     "pendulum": ("quick", "pendulum"),
+    "pendulum-weak": ("quick", "pendulum-weak"),
     "halfcheetah-medium-replay": ("cpu", "halfcheetah-medium-replay"),
+    "hopper-medium-replay": ("cpu", "hopper-medium-replay"),
+    "walker2d-medium-replay": ("cpu", "walker2d-medium-replay"),
 }
-ALGORITHMS = {"vadt": VADT, "iql": IQL}
+#: The algorithms fine-tuned from an offline model, and their changes from the suite's settings: DT online is
+#: Online DT's (a stochastic policy under an entropy target, trained offline the same way before it goes online).
+ALGORITHMS: dict[str, tuple[type, dict[str, Any]]] = {
+    "vadt": (VADT, {}), "iql": (IQL, {}), "dt": (DT, {"stochastic": True}),
+}  # fmt: skip
 #: The tasks whose table gives the normalized score (D4RL's, from the dataset's reference scores).
-NORMALIZED = ("halfcheetah-medium-replay",)
+NORMALIZED = ("halfcheetah-medium-replay", "hopper-medium-replay", "walker2d-medium-replay")
+
+
+def pendulum_weak() -> DatasetSpec:
+    """
+    30 episodes of a weak controller: energy pumping that swings the pendulum up but never holds it there, with
+    action noise of std up to 0.1 (returns about -530 on average; the swing-up controller that holds the top about
+    -150). The noise is kept small on purpose: under noise of std up to 2 the data holds every action near the top,
+    and V-ADT learned offline to hold it (-135 on seed 0), leaving fine-tuning nothing to do. With this little
+    noise the data holds one action per state, so an offline policy can only follow the controller, and what it
+    gains online it learns from its own episodes.
+    """
+    quick = SUITES["quick"].datasets["pendulum"]
+    kwargs = {"n_episodes": 30, "controller": "pump", "max_noise": 0.1}
+    return replace(quick, dataset_id="bench/pendulum-weak-v0", recipe_kwargs=kwargs)
 
 
 def task_setup(task: str, smoke: bool) -> tuple[Any, Any]:
     """The suite and dataset spec of ``task`` (``--smoke`` takes the smoke suite's budgets and small datasets)."""
     suite_name, dataset = TASKS[task]
+    spec = pendulum_weak() if dataset == "pendulum-weak" else SUITES[suite_name].datasets[dataset]
     if smoke:
         smoke_suite = SUITES["smoke"]
-        spec = smoke_suite.datasets.get(dataset, SUITES[suite_name].datasets[dataset])
-        return smoke_suite, spec
-    return SUITES[suite_name], SUITES[suite_name].datasets[dataset]
+        return smoke_suite, smoke_suite.datasets.get(dataset, spec)
+    return SUITES[suite_name], spec
 
 
 def score(model: Any, env_id: str, episodes: int, seed: int) -> float:
@@ -73,18 +96,18 @@ def normalized(value: float | None, refs: tuple[float, float] | None) -> float |
 def run_adt(task: str, algorithm: str, seed: int, args: argparse.Namespace) -> dict[str, Any]:
     suite, spec = task_setup(task, args.smoke)
     data, eval_spec, refs = load_offline_data(spec)
-    kwargs = build_kwargs(suite, algorithm, spec, seed)
-    scale = reward_scale_of(spec, data)
-    if scale is not None:
-        kwargs["reward_scale"] = scale
+    # The run's own arguments (the reward scale for the algorithms with a critic; DT refuses one).
+    kwargs = run_kwargs(suite, algorithm, spec, seed, data)
     env_id = eval_spec.id
-    model = ALGORITHMS[algorithm](dataset=data, env=make_vec_env(env_id, n_envs=1, seed=seed), **kwargs)
+    cls, changes = ALGORITHMS[algorithm]
+    model = cls(dataset=data, env=make_vec_env(env_id, n_envs=1, seed=seed), **{**kwargs, **changes})
     start = time.time()
-    cached = pretrain_or_load_critic(model, args.critic_dir, spec.dataset_id, seed)
+    # DT has no critic; Online DT explores by sampling its stochastic policy, not by added noise.
+    cached = algorithm != "dt" and pretrain_or_load_critic(model, args.critic_dir, spec.dataset_id, seed)
     model.learn(suite.steps)
     offline = score(model, env_id, args.eval_episodes, seed)
     action_dim = int(np.prod(model.action_space.shape))
-    noise = NormalActionNoise(np.zeros(action_dim), args.noise * np.ones(action_dim))
+    noise = None if algorithm == "dt" else NormalActionNoise(np.zeros(action_dim), args.noise * np.ones(action_dim))
     model.learn_online(
         args.online_steps, online_fraction=args.online_fraction, utd_ratio=args.utd_ratio, action_noise=noise,
         online_ramp=args.online_ramp, buffer_size=max(args.online_steps, 1_000),
@@ -124,7 +147,7 @@ def table(results: list[dict[str, Any]]) -> str:
     ]
     order = {name: i for i, name in enumerate(TASKS)}
     keys = {(r["task"], r["online_steps"], r["algorithm"]) for r in results}
-    for task, steps, algorithm in sorted(keys, key=lambda k: (order[k[0]], k[1], ["vadt", "iql", "sac"].index(k[2]))):
+    for task, steps, algorithm in sorted(keys, key=lambda k: (order[k[0]], k[1], [*ALGORITHMS, "sac"].index(k[2]))):
         group = [r for r in results if (r["task"], r["online_steps"], r["algorithm"]) == (task, steps, algorithm)]
         rows = sorted(group, key=lambda r: r["seed"])
         key = "_normalized" if task in NORMALIZED else ""  # MuJoCo rows in normalized score, the others in return
@@ -138,7 +161,7 @@ def table(results: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=["stitch", "pendulum"], choices=sorted(TASKS))
-    parser.add_argument("--algorithms", nargs="+", default=["vadt", "iql", "sac"], choices=["vadt", "iql", "sac"])
+    parser.add_argument("--algorithms", nargs="+", default=["vadt", "iql", "sac"], choices=[*ALGORITHMS, "sac"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--online-steps", type=int, default=20_000)
     parser.add_argument("--online-fraction", type=float, default=0.5)

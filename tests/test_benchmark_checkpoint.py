@@ -143,7 +143,7 @@ def test_a_d3rlpy_peer_run_stopped_after_an_evaluation_resumes_there_and_ends_as
 def test_a_critic_pretraining_stopped_part_way_goes_on_and_ends_with_the_uninterrupted_critic(
     in_process, monkeypatch, algorithm
 ):
-    from sb3_adt.benchmark import training
+    from sb3_adt.benchmark import critic_cache, training
     from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, import_object, load_offline_data
 
     suite = SUITES["smoke"]
@@ -158,9 +158,9 @@ def test_a_critic_pretraining_stopped_part_way_goes_on_and_ends_with_the_uninter
         return import_object(ALGORITHMS[algorithm].path)(dataset=data, **kwargs)
 
     reference = model()
-    assert not training.pretrain_or_load_critic(reference, in_process / "reference", "d", 0)
+    assert not critic_cache.pretrain_or_load_critic(reference, in_process / "reference", "d", 0)
 
-    save, calls = training._save_partial_critic, []
+    save, calls = critic_cache._save_partial_critic, []
 
     def save_then_stop(*args):
         save(*args)
@@ -170,15 +170,15 @@ def test_a_critic_pretraining_stopped_part_way_goes_on_and_ends_with_the_uninter
 
     stopped = model()
     with monkeypatch.context() as patch:
-        patch.setattr(training, "_save_partial_critic", save_then_stop)
+        patch.setattr(critic_cache, "_save_partial_critic", save_then_stop)
         with pytest.raises(Killed):
-            training.pretrain_or_load_critic(stopped, in_process / "stopped", "d", 0)
+            critic_cache.pretrain_or_load_critic(stopped, in_process / "stopped", "d", 0)
     assert calls == [3, 6] and not stopped.critic_pretrained
     (partial,) = (in_process / "stopped").glob("*.partial.pt")
 
     # A new process: a new model, the lock of the dead run taken over, the partial critic continued from step 6.
     resumed = model()
-    assert not training.pretrain_or_load_critic(resumed, in_process / "stopped", "d", 0)
+    assert not critic_cache.pretrain_or_load_critic(resumed, in_process / "stopped", "d", 0)
     assert resumed._critic_num_timesteps == reference._critic_num_timesteps == suite.critic_steps
     assert not partial.exists()
     ours, theirs = resumed.policy.state_dict(), reference.policy.state_dict()
@@ -192,7 +192,7 @@ def test_a_cached_critic_comes_with_its_optimizers(in_process, algorithm):
     """A run that loads the cache fine-tunes from the Adam moments of the run that pretrained the critic."""
     from stable_baselines3.common.save_util import recursive_getattr
 
-    from sb3_adt.benchmark import training
+    from sb3_adt.benchmark import critic_cache, training
     from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, import_object, load_offline_data
 
     suite = SUITES["smoke"]
@@ -204,8 +204,8 @@ def test_a_cached_critic_comes_with_its_optimizers(in_process, algorithm):
         return import_object(ALGORITHMS[algorithm].path)(dataset=data, **kwargs)
 
     trained, loaded = model(), model()
-    assert not training.pretrain_or_load_critic(trained, in_process / "cache", "d", 0)
-    assert training.pretrain_or_load_critic(loaded, in_process / "cache", "d", 0)
+    assert not critic_cache.pretrain_or_load_critic(trained, in_process / "cache", "d", 0)
+    assert critic_cache.pretrain_or_load_critic(loaded, in_process / "cache", "d", 0)
     names = trained._critic_optimizer_names()
     assert names
     for name in names:
@@ -219,7 +219,33 @@ def test_a_cached_critic_comes_with_its_optimizers(in_process, algorithm):
     (path,) = (in_process / "cache").glob("*.pt")
     th.save(th.load(path, weights_only=True)["policy"], path)
     older = model()
-    assert training.pretrain_or_load_critic(older, in_process / "cache", "d", 0)
+    assert critic_cache.pretrain_or_load_critic(older, in_process / "cache", "d", 0)
     assert not recursive_getattr(older, names[0]).state_dict()["state"]
     ours, theirs = older.policy.state_dict(), trained.policy.state_dict()
     assert all(th.equal(ours[k], theirs[k]) for k in ours if k.startswith("critic."))
+
+
+def test_a_timed_critic_without_its_cpu_record_is_refused_and_kept(in_process):
+    """A run under a CPU budget is charged the cached critic's CPU time; without its record it cannot be."""
+    from sb3_adt.benchmark import critic_cache, training
+    from sb3_adt.benchmark.budget import CPUClock
+    from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, import_object, load_offline_data
+
+    suite = SUITES["smoke"]
+    spec = suite.datasets["stitch"]
+    data, _, _ = load_offline_data(spec)
+    kwargs = training.build_kwargs(suite, "iql", spec, 0)
+
+    def run() -> bool:
+        model = import_object(ALGORITHMS["iql"].path)(dataset=data, **kwargs)
+        return critic_cache.pretrain_or_load_critic(model, in_process / "cache", "d", 0, CPUClock(10.0, (1.0,)), 0.2)
+
+    assert not run()
+    assert run()  # charged from the record beside it
+    (record,) = (in_process / "cache").glob("*.json")
+    (path,) = (in_process / "cache").glob("*.pt")
+    record.unlink()
+    kept = path.read_bytes()
+    with pytest.raises(ValueError, match=r"no record of the CPU time.*put that file back.*or delete"):
+        run()
+    assert path.read_bytes() == kept and not list((in_process / "cache").glob("*.lock"))

@@ -213,7 +213,7 @@ def test_the_grid_spreads_over_two_nodes_and_survives_the_death_of_one(tmp_path)
 
         # A critic's lock left by a run on the dead node is taken over, even from another host; a live node's is not.
         code = (
-            "import ray\nfrom pathlib import Path\nfrom sb3_adt.benchmark.training import _take_lock\n"
+            "import ray\nfrom pathlib import Path\nfrom sb3_adt.benchmark.critic_cache import _take_lock\n"
             f"ray.init(address={address!r}, log_to_driver=False)\nlock = Path({str(tmp_path / 'critic.lock')!r})\n"
             f"lock.write_text('elsewhere 1 {second_id}')\nassert not _take_lock(lock) and not lock.exists()\n"
             f"lock.write_text('elsewhere 1 {ray_node_id_of_head(nodes, second_id)}')\n"

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 import torch as th
 
+from sb3_adt.benchmark.critic_cache import _take_lock, critic_key
 from sb3_adt.benchmark.diagnostics import critic_diagnostics, discounted_returns
 from sb3_adt.benchmark.report import markdown_table
 from sb3_adt.benchmark.runner import load_results, run_benchmark, run_dir
 from sb3_adt.benchmark.suites import SUITES
-from sb3_adt.benchmark.training import RunResult, _take_lock, critic_key
+from sb3_adt.benchmark.training import RunResult
 
 
 @pytest.fixture
@@ -65,6 +66,21 @@ def test_a_grid_kept_from_other_data_is_refused_and_left_as_it_was(smoke_root, m
         run_benchmark("smoke", ["iql"], ["stitch"], seeds=2, out=out, progress=False)
     assert json.loads(kept.read_text()) == other
     assert not run_dir(out, "iql", "stitch", 1).exists()
+
+
+def test_a_confirmation_runs_the_seeds_the_screen_never_saw(smoke_root, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)
+    out = smoke_root / "out"
+    screen = run_benchmark("smoke", ["iql"], ["stitch"], seeds=1, out=out, progress=False)
+    confirm = run_benchmark("smoke", ["iql"], ["stitch"], seeds=2, first_seed=3, out=out, progress=False)
+    assert [r.seed for r in screen] == [0] and sorted(r.seed for r in confirm) == [3, 4]
+    assert sorted(p.name for p in (out / "runs" / "iql" / "stitch").iterdir()) == ["seed_0", "seed_3", "seed_4"]
+    for seed in (3, 4):
+        assert json.loads((run_dir(out, "iql", "stitch", seed) / "result.json").read_text())["seed"] == seed
+    with pytest.raises(ValueError, match="first_seed must be a whole number of at least 0"):
+        run_benchmark("smoke", ["iql"], ["stitch"], seeds=1, first_seed=-1, out=out, progress=False)
 
 
 def test_the_data_fingerprint_is_the_same_for_the_same_recipe_and_changes_with_the_data(tmp_path, monkeypatch):

@@ -433,6 +433,26 @@ def test_pendulum_recipe_via_cli(minari_dir: Path) -> None:
     assert callable(datasets.make_pendulum_dataset)
 
 
+def test_the_weak_pendulum_controller_leaves_room_to_improve(minari_dir: Path) -> None:
+    from sb3_adt.datasets.pendulum import make_pendulum_dataset
+
+    args = ["pendulum", "--episodes", "6", "--max-noise", "2.0"]
+    assert main([*args, "--controller", "pump", "--dataset-id", "sb3_adt/pendulum-pump-test-v0"]) == 0
+    assert main([*args, "--dataset-id", "sb3_adt/pendulum-swing-test-v0"]) == 0
+    returns = {}
+    for name in ("pump", "swing"):
+        dataset = minari.load_dataset(f"sb3_adt/pendulum-{name}-test-v0")
+        returns[name] = np.mean([episode.rewards.sum() for episode in dataset.iterate_episodes()])
+        assert dataset.total_episodes == 6
+    # Energy pumping swings the pendulum up and through the top, but never holds it there: its best episodes stay
+    # far below the swing-up controller's, whose reference max the data shares.
+    assert returns["pump"] < returns["swing"] - 200
+    assert "pump controller" in minari.load_dataset("sb3_adt/pendulum-pump-test-v0").storage.metadata["algorithm_name"]
+    with pytest.raises(ValueError, match="controller must be one of"):
+        make_pendulum_dataset("sb3_adt/pendulum-bad-v0", controller="pid")
+    assert not (minari_dir / "sb3_adt" / "pendulum-bad-v0").exists()
+
+
 def test_mujoco_trains_a_behavior_policy_when_none(minari_dir: Path, tmp_path: Path) -> None:
     # A target every policy reaches stops SAC at its first evaluation, still inside its random warm-up.
     train_kwargs = {"eval_freq": 300, "n_eval_episodes": 1, "learning_starts": 1000}

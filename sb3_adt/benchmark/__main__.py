@@ -26,6 +26,8 @@ def build_parser(prog: str = "python -m sb3_adt.benchmark") -> argparse.Argument
     parser.add_argument("--algos", nargs="+", default=None, help=f"default: the suite's; known: {sorted(ALGORITHMS)}")
     parser.add_argument("--datasets", nargs="+", default=None, help="dataset names of the suite (default: all)")
     parser.add_argument("--seeds", type=int, default=None, help="number of seeds (default: the suite's)")
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="the first seed (--seeds 3 --first-seed 3: seeds 3, 4 and 5)")  # fmt: skip
     parser.add_argument("--out", default=None, help="output folder (default: benchmark_results/<suite>)")
     parser.add_argument(
         "--ray-address", default=None, help="a running Ray cluster ('auto' after `ray start --head`); default: local"
@@ -90,6 +92,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m sb3_adt.bench
         ray_address=args.ray_address, num_cpus=args.num_cpus, threads=args.threads, verbose=args.verbose,
         progress=not args.no_progress, retry_failed=args.retry_failed, report_only=args.report_only,
         cpu_minutes=args.cpu_minutes, gpus_per_run=args.gpus_per_run, use_ray=not args.no_ray,
+        first_seed=args.first_seed,
     )  # fmt: skip
     if args.results_md:
         from sb3_adt.benchmark.report import write_results_page

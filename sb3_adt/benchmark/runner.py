@@ -101,6 +101,7 @@ def run_benchmark(
     gpus_per_run: float = 0.0,
     lost_retries: int = cluster.LOST_RUN_RETRIES,
     use_ray: bool = True,
+    first_seed: int = 0,
 ) -> list[RunResult]:
     """
     Run every (algorithm, dataset, seed) of a suite with the same budget through Ray, then write
@@ -118,7 +119,7 @@ def run_benchmark(
     :param suite_name: ``"smoke"``, ``"quick"``, ``"cpu"`` or ``"paper"``
     :param algorithms: algorithm names (default: the suite's)
     :param datasets: dataset names of the suite (default: all)
-    :param seeds: number of seeds, 0..seeds-1 (default: the suite's)
+    :param seeds: number of seeds, ``first_seed`` to ``first_seed + seeds - 1`` (default: the suite's number)
     :param out: output folder
     :param ray_address: address of a running Ray cluster (``"auto"`` for the local ``ray start --head``); None
         starts a local instance
@@ -136,6 +137,8 @@ def run_benchmark(
         gone) is submitted again, going on from its last checkpoint, before it is recorded as failed
     :param use_ray: False runs the grid one run after another in this process, as without Ray installed (a small
         grid, or a machine too busy for Ray's start-up)
+    :param first_seed: the first seed: a screen on seeds 0-2 then its confirmation on seeds 3-5, which the screen
+        never saw, are ``seeds=3`` and ``seeds=3, first_seed=3``
     :return: the results of the grid found on disk after running (finished now or earlier)
     """
     ray: Any = None
@@ -182,6 +185,8 @@ def run_benchmark(
     if not plotting_available():
         print(PLOTS_MISSING, file=sys.stderr, flush=True)
     n_seeds = suite.seeds if seeds is None else seeds
+    if isinstance(first_seed, bool) or not isinstance(first_seed, int) or first_seed < 0:
+        raise ValueError(f"first_seed must be a whole number of at least 0, got {first_seed!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -192,7 +197,7 @@ def run_benchmark(
         for algorithm in sorted(algorithms, key=_schedule_order)
         if algorithm_applies(algorithm, suite.datasets[name]) and not (
             ALGORITHMS[algorithm].peer and suite.datasets[name].goal)
-        for seed in range(n_seeds)
+        for seed in range(first_seed, first_seed + n_seeds)
     ]  # fmt: skip
     on_disk = {(r.algorithm, r.dataset, r.seed): r for r in load_results(out)}
     jobs = [key for key in grid if key not in on_disk or (retry_failed and on_disk[key].error is not None)]

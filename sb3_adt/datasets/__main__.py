@@ -131,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     pendulum = sub.add_parser("pendulum", help=RECIPES["pendulum"])
     pendulum.add_argument("--episodes", type=int, default=None, help="number of episodes (default: the recipe's)")
+    pendulum.add_argument("--controller", choices=("swing-up", "pump"), default="swing-up",
+                          help="pump: a weak controller that never holds the top")  # fmt: skip
+    pendulum.add_argument("--max-noise", type=float, default=3.0, help="largest per-episode action noise std")
     _add_common(pendulum)
     return parser
 
@@ -259,7 +262,7 @@ def run(args: argparse.Namespace) -> Any:
             del kwargs["dataset_id"]  # let the recipe use its own default id
         if args.episodes is not None:
             kwargs["n_episodes"] = args.episodes
-        return make_pendulum_dataset(**kwargs)
+        return make_pendulum_dataset(controller=args.controller, max_noise=args.max_noise, **kwargs)
     raise ValueError(f"Unknown recipe {args.recipe!r}")  # pragma: no cover - argparse restricts the choices
 
 

@@ -1,4 +1,4 @@
-"""Pendulum-v1 dataset of mixed quality: an energy-pumping swing-up controller with per-episode action noise."""
+"""Pendulum-v1 datasets: an energy-pumping swing-up controller (or a weak one) with per-episode action noise."""
 
 from __future__ import annotations
 
@@ -19,10 +19,15 @@ def swing_up_action(obs: np.ndarray) -> np.ndarray:
     theta = np.arctan2(sin, cos)
     if cos > 0.85:
         u = -(10.0 * theta + 2.0 * thdot)
-    else:
-        energy = 0.5 * thdot**2 - 15.0 * (1.0 - cos)
-        u = 2.0 * np.sign(thdot if abs(thdot) > 1e-3 else 1.0) * (1.0 if energy < 0 else -1.0)
-    return np.array([np.clip(u, -2.0, 2.0)], dtype=np.float32)
+        return np.array([np.clip(u, -2.0, 2.0)], dtype=np.float32)
+    return pump_action(obs)
+
+
+def pump_action(obs: np.ndarray) -> np.ndarray:
+    """A weak controller: the swing-up controller's energy pumping everywhere, so it never holds the top."""
+    cos, _, thdot = obs
+    energy = 0.5 * thdot**2 - 15.0 * (1.0 - cos)
+    return np.array([2.0 * np.sign(thdot if abs(thdot) > 1e-3 else 1.0) * (1.0 if energy < 0 else -1.0)], np.float32)
 
 
 @recipe
@@ -31,19 +36,28 @@ def make_pendulum_dataset(
     n_episodes: int = 100,
     max_noise: float = 3.0,
     seed: int = 0,
+    controller: str = "swing-up",
     overwrite: bool = False,
 ) -> minari.MinariDataset:
     """
-    Roll out the swing-up controller on ``Pendulum-v1`` with Gaussian action noise whose std is drawn per episode
-    from ``[0, max_noise]``, so the data ranges from near-optimal to near-random episodes (200 steps each,
-    truncated). Reference scores: the random policy (min) and the noiseless controller (max).
+    Roll out a controller (the swing-up one by default) on ``Pendulum-v1`` with Gaussian action noise whose std is
+    drawn per episode from ``[0, max_noise]``, so the data ranges from the controller's level to near-random
+    episodes (200 steps each, truncated). Reference scores: the random policy (min) and the noiseless swing-up
+    controller (max).
 
     :param dataset_id: Minari dataset id to create
     :param n_episodes: number of episodes
     :param max_noise: largest per-episode action noise std (the action range is [-2, 2])
     :param seed: seed of the env resets and of the noise
+    :param controller: ``"swing-up"`` (:func:`swing_up_action`) or ``"pump"`` (:func:`pump_action`: a weak
+        controller that swings the pendulum up but never holds it there, whose data leaves a policy room to improve
+        online; its reference max is still the swing-up controller's)
     :param overwrite: replace an existing dataset with this id
     """
+    controllers = {"swing-up": swing_up_action, "pump": pump_action}
+    if controller not in controllers:
+        raise ValueError(f"controller must be one of {sorted(controllers)}, got {controller!r}")
+    act = controllers[controller]
     existing = check_can_write(dataset_id, overwrite)
     if existing is not None:
         return existing
@@ -58,7 +72,7 @@ def make_pendulum_dataset(
         observations, actions, rewards, truncations = [obs], [], [], []
         done = False
         while not done:
-            action = np.clip(swing_up_action(obs) + noise * rng.standard_normal(1), low, high).astype(np.float32)
+            action = np.clip(act(obs) + noise * rng.standard_normal(1), low, high).astype(np.float32)
             obs, reward, terminated, truncated, _ = env.step(action)
             observations.append(obs)
             actions.append(action)
@@ -79,8 +93,8 @@ def make_pendulum_dataset(
         eval_env="Pendulum-v1",
         ref_min_score=ref_min,
         ref_max_score=ref_max,
-        algorithm_name="swing-up controller with per-episode Gaussian action noise",
-        description=f"Pendulum-v1, swing-up controller with per-episode noise std uniform in [0, {max_noise}]. "
+        algorithm_name=f"{controller} controller with per-episode Gaussian action noise",
+        description=f"Pendulum-v1, {controller} controller with per-episode noise std uniform in [0, {max_noise}]. "
         f"{n_episodes} episodes of 200 steps, truncations only. Reference scores over {n_ref} episodes: random "
         "actions (min), the noiseless controller (max).",
         num_episodes_average_score=n_ref,

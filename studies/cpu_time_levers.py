@@ -50,6 +50,14 @@ LEVERS: dict[str, AlgorithmSpec] = {
     "vadt-small-ctx1": _lever(
         "vadt", "lever: d_model 64, 2 blocks, context 1", {"context_len": 1}, policy_kwargs=SMALL
     ),
+    # ... and without gradient clipping, as IQL's MLP actor trains on the same critic: is the clipping (every step the
+    # same length, so a row's share of it is its weight over its batch's) what keeps it from stitching?
+    "vadt-small-ctx1-noclip": _lever(
+        "vadt",
+        "lever: d_model 64, 2 blocks, context 1, no gradient clipping",
+        {"context_len": 1, "max_grad_norm": float("inf")},
+        policy_kwargs=SMALL,
+    ),
     "gadt-small": _lever("gadt", "lever: d_model 64, 2 blocks, context 5", {"context_len": 5}, policy_kwargs=SMALL),
     # The batch and the learning rate at equal time.
     "vadt-b256": _lever("vadt", "lever: batch 256 and learning rate 4e-4", {"batch_size": 256, "learning_rate": 4e-4}),

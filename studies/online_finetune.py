@@ -38,7 +38,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 from sb3_adt import DT, IQL, VADT
 from sb3_adt.benchmark.critic_cache import pretrain_or_load_critic
 from sb3_adt.benchmark.suites import SUITES, DatasetSpec, load_offline_data
-from sb3_adt.benchmark.training import run_kwargs
+from sb3_adt.benchmark.training import run_kwargs, source_commit
 from sb3_adt.common.evaluation import evaluate_policy
 
 #: Each task's suite and dataset in it (the smoke suite's stand-in for a quick check).
@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> None:
                     continue
                 run = run_sac(task, seed, args) if algorithm == "sac" else run_adt(task, algorithm, seed, args)
                 results.append({"task": task, "algorithm": algorithm, "seed": seed,
-                                "online_steps": args.online_steps, **run})  # fmt: skip
+                                "online_steps": args.online_steps, **run, **source_commit()})  # fmt: skip
                 print(json.dumps(results[-1]), flush=True)
                 path.write_text(json.dumps(results, indent=2))
     print(table(results))

@@ -36,7 +36,7 @@ from stable_baselines3.common.monitor import Monitor
 from sb3_adt.benchmark.budget import CPUClock
 from sb3_adt.benchmark.critic_cache import pretrain_or_load_critic
 from sb3_adt.benchmark.suites import ALGORITHMS, SUITES, import_object, load_offline_data
-from sb3_adt.benchmark.training import run_kwargs
+from sb3_adt.benchmark.training import run_kwargs, source_commit
 from sb3_adt.common.samplers import SegmentSampler
 from sb3_adt.common.training_loop import actor_loss
 
@@ -94,7 +94,8 @@ def main(argv: list[str] | None = None) -> None:
     pretrain_or_load_critic(model, args.critics, spec.dataset_id, args.seed, clock,
                             suite.critic_share * clock.budget_s)  # fmt: skip
     results: dict[str, Any] = {"dataset": args.dataset, "seed": args.seed, "batch_size": model.batch_size,
-                               "max_grad_norm": model.max_grad_norm, "anchor": model.segment_anchor}  # fmt: skip
+                               "max_grad_norm": model.max_grad_norm, "anchor": model.segment_anchor,
+                               **source_commit()}  # fmt: skip
     for draw in ("uniform", "weighted"):
         model.segment_sampling = draw
         th.manual_seed(args.seed)

@@ -46,6 +46,7 @@ TASKS = {
     "stitch": ("quick", "stitch"),
     "pendulum": ("quick", "pendulum"),
     "pendulum-weak": ("quick", "pendulum-weak"),
+    "pendulum-timid": ("quick", "pendulum-timid"),
     "halfcheetah-medium-replay": ("cpu", "halfcheetah-medium-replay"),
     "hopper-medium-replay": ("cpu", "hopper-medium-replay"),
     "walker2d-medium-replay": ("cpu", "walker2d-medium-replay"),
@@ -73,10 +74,27 @@ def pendulum_weak() -> DatasetSpec:
     return replace(quick, dataset_id="bench/pendulum-weak-v0", recipe_kwargs=kwargs)
 
 
+def pendulum_timid() -> DatasetSpec:
+    """
+    The weak controller's 30 episodes with its torques clipped to 0.5 (the env's limit is 2). The pump data of
+    :func:`pendulum_weak` left V-ADT nothing to gain online: offline it was already at SAC's level after 6,000 env
+    steps, because bang-bang pumping at full torque shows near the top the torques that hold it there. Clipped to
+    0.5, the data shows no torque that can hold the top from most states: the swing-up controller clipped the same
+    way returns about -660 (against -184 unclipped, 20 episodes), so an offline policy that keeps to the data's
+    actions leaves room that only its own episodes can show it.
+    """
+    quick = SUITES["quick"].datasets["pendulum"]
+    kwargs = {"n_episodes": 30, "controller": "pump", "max_noise": 0.1, "torque_limit": 0.5}
+    return replace(quick, dataset_id="bench/pendulum-timid-v0", recipe_kwargs=kwargs)
+
+
+SPECS = {"pendulum-weak": pendulum_weak, "pendulum-timid": pendulum_timid}
+
+
 def task_setup(task: str, smoke: bool) -> tuple[Any, Any]:
     """The suite and dataset spec of ``task`` (``--smoke`` takes the smoke suite's budgets and small datasets)."""
     suite_name, dataset = TASKS[task]
-    spec = pendulum_weak() if dataset == "pendulum-weak" else SUITES[suite_name].datasets[dataset]
+    spec = SPECS[dataset]() if dataset in SPECS else SUITES[suite_name].datasets[dataset]
     if smoke:
         smoke_suite = SUITES["smoke"]
         return smoke_suite, smoke_suite.datasets.get(dataset, spec)

@@ -498,3 +498,19 @@ def test_default_behavior_files_are_looked_up_in_the_folder_the_environment_name
     # No replay buffer there: the error names the folder it looked in.
     with pytest.raises(FileNotFoundError, match=str(tmp_path)):
         make_mujoco_dataset("hopper", "medium-replay", dataset_id="test/no-replay-v0")
+
+
+def test_a_timid_pendulum_controller_keeps_to_its_torque_limit(minari_dir: Path) -> None:
+    from sb3_adt.datasets.pendulum import make_pendulum_dataset
+
+    args = ["pendulum", "--episodes", "3", "--max-noise", "0.0", "--controller", "pump"]
+    assert main([*args, "--torque-limit", "0.3", "--dataset-id", "sb3_adt/pendulum-timid-test-v0"]) == 0
+    dataset = minari.load_dataset("sb3_adt/pendulum-timid-test-v0")
+    actions = np.concatenate([episode.actions for episode in dataset.iterate_episodes()])
+    # Bang-bang pumping clipped to the limit: every torque is +-0.3, none of the env's larger ones.
+    np.testing.assert_allclose(np.abs(actions), 0.3, rtol=1e-6)
+    assert "torques clipped to 0.3" in dataset.storage.metadata["algorithm_name"]
+    for bad in (0.0, 2.5):
+        with pytest.raises(ValueError, match="torque_limit must be in"):
+            make_pendulum_dataset("sb3_adt/pendulum-bad-v0", torque_limit=bad)
+    assert not (minari_dir / "sb3_adt" / "pendulum-bad-v0").exists()

@@ -134,6 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
     pendulum.add_argument("--controller", choices=("swing-up", "pump"), default="swing-up",
                           help="pump: a weak controller that never holds the top")  # fmt: skip
     pendulum.add_argument("--max-noise", type=float, default=3.0, help="largest per-episode action noise std")
+    pendulum.add_argument(
+        "--torque-limit", type=float, default=2.0, help="clip the controller's torques (before noise)"
+    )
     _add_common(pendulum)
     return parser
 
@@ -262,7 +265,9 @@ def run(args: argparse.Namespace) -> Any:
             del kwargs["dataset_id"]  # let the recipe use its own default id
         if args.episodes is not None:
             kwargs["n_episodes"] = args.episodes
-        return make_pendulum_dataset(controller=args.controller, max_noise=args.max_noise, **kwargs)
+        return make_pendulum_dataset(
+            controller=args.controller, max_noise=args.max_noise, torque_limit=args.torque_limit, **kwargs
+        )
     raise ValueError(f"Unknown recipe {args.recipe!r}")  # pragma: no cover - argparse restricts the choices
 
 

@@ -37,6 +37,7 @@ def make_pendulum_dataset(
     max_noise: float = 3.0,
     seed: int = 0,
     controller: str = "swing-up",
+    torque_limit: float = 2.0,
     overwrite: bool = False,
 ) -> minari.MinariDataset:
     """
@@ -52,11 +53,16 @@ def make_pendulum_dataset(
     :param controller: ``"swing-up"`` (:func:`swing_up_action`) or ``"pump"`` (:func:`pump_action`: a weak
         controller that swings the pendulum up but never holds it there, whose data leaves a policy room to improve
         online; its reference max is still the swing-up controller's)
+    :param torque_limit: the controller's torques are clipped to ``[-torque_limit, torque_limit]`` before the noise
+        (the env's own limit is 2): a timid controller whose data shows a policy no large torque, so that an offline
+        policy, which keeps to the data's actions, leaves room to improve online
     :param overwrite: replace an existing dataset with this id
     """
     controllers = {"swing-up": swing_up_action, "pump": pump_action}
     if controller not in controllers:
         raise ValueError(f"controller must be one of {sorted(controllers)}, got {controller!r}")
+    if not 0.0 < torque_limit <= 2.0:
+        raise ValueError(f"torque_limit must be in (0, 2] (Pendulum-v1's largest torque is 2), got {torque_limit}")
     act = controllers[controller]
     existing = check_can_write(dataset_id, overwrite)
     if existing is not None:
@@ -72,7 +78,9 @@ def make_pendulum_dataset(
         observations, actions, rewards, truncations = [obs], [], [], []
         done = False
         while not done:
-            action = np.clip(act(obs) + noise * rng.standard_normal(1), low, high).astype(np.float32)
+            action = np.clip(
+                np.clip(act(obs), -torque_limit, torque_limit) + noise * rng.standard_normal(1), low, high
+            ).astype(np.float32)
             obs, reward, terminated, truncated, _ = env.step(action)
             observations.append(obs)
             actions.append(action)
@@ -84,6 +92,7 @@ def make_pendulum_dataset(
             np.asarray(truncations), seed=seed * 100_003 + episode,
         ))  # fmt: skip
     n_ref = 5
+    timid = f" (torques clipped to {torque_limit})" if torque_limit < 2.0 else ""
     ref_min = evaluate_returns(env, None, n_ref, seed=10**6 + seed).mean()
     ref_max = evaluate_returns(env, swing_up_action, n_ref, seed=10**6 + seed).mean()
     return write_dataset(
@@ -93,8 +102,9 @@ def make_pendulum_dataset(
         eval_env="Pendulum-v1",
         ref_min_score=ref_min,
         ref_max_score=ref_max,
-        algorithm_name=f"{controller} controller with per-episode Gaussian action noise",
-        description=f"Pendulum-v1, {controller} controller with per-episode noise std uniform in [0, {max_noise}]. "
+        algorithm_name=f"{controller} controller{timid} with per-episode Gaussian action noise",
+        description=f"Pendulum-v1, {controller} controller{timid} with per-episode noise std uniform in "
+        f"[0, {max_noise}]. "
         f"{n_episodes} episodes of 200 steps, truncations only. Reference scores over {n_ref} episodes: random "
         "actions (min), the noiseless controller (max).",
         num_episodes_average_score=n_ref,

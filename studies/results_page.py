@@ -285,9 +285,50 @@ def cpu_time_table(references: dict[str, Any]) -> list[str]:
                 critic_minutes = np.mean([r.critic_cpu_s for r in mine]) / 60
                 critic = f"{int(np.mean([r.critic_steps for r in mine])):,} ({critic_minutes:.1f})"
             lines.append(f"| {dataset} | {algorithm} | {len(mine)} | {at} | {steps:,} | {critic} |")
-    lines += ["", "Score against CPU-minutes, a picture per row (the mean over the seeds, its min-max band):", ""]
+    lines += ["", *screen_table(references)]
+    lines += ["Score against CPU-minutes, a picture per row (the mean over the seeds, its min-max band):", ""]
     for dataset in dict.fromkeys(r.dataset for r in sorted(runs, key=lambda r: list(ROWS).index(r.dataset))):
         lines.append(f"![{dataset} at equal CPU time](docs/results/{CPU_CURVES.format(dataset=dataset)})")
+    return [*lines, ""]
+
+
+def screen_table(references: dict[str, Any]) -> list[str]:
+    """
+    The screen of issue 43's rule, from the kept ``cpu-time`` runs of seeds 0-2: each lever against the algorithm whose
+    default it changes (``vadt-small`` against ``vadt``), row by row, at the end of the budget. A row loses when the
+    lever's mean is below the default's by more than the larger of the two seeds' standard deviations; a lever is
+    adoptable only with its three screen seeds and the default's on every row, and no row lost.
+    """
+    from sb3_adt.benchmark.runner import load_results
+
+    folder = ROOT / "benchmark_results" / "cpu-time"
+    runs = [r for r in load_results(folder) if r.error is None and r.seed in (0, 1, 2)] if folder.exists() else []
+    final: dict[tuple[str, str], list[float]] = {}
+    for r in runs:
+        final.setdefault((r.algorithm, r.dataset), []).append(
+            float(np.mean(normalize(r.final_returns, references[r.dataset_id])))
+        )
+    algorithms = {a for a, _ in final}
+    levers = sorted(a for a in algorithms if "-" in a and not a.startswith("d3rlpy") and a.split("-")[0] in algorithms)
+    if not levers:
+        return []
+    lines = ["The screen (seeds 0-2, the score at 15 CPU-minutes): each lever against the default it changes. A row "
+             "loses when the lever's mean is below the default's by more than the larger of the two seeds' std; a "
+             "lever is adopted only with three seeds of both on every row of its kind and no row lost.", "",
+             "| lever | dataset | default: mean ± std (seeds) | lever: mean ± std (seeds) | difference | verdict |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for lever in levers:
+        base = lever.split("-")[0]
+        for dataset in sorted({d for a, d in final if a == lever}, key=list(ROWS).index):
+            mine, theirs = final[(lever, dataset)], final.get((base, dataset), [])
+            if not theirs:
+                continue
+            gap = float(np.mean(mine) - np.mean(theirs))
+            verdict = "loses" if gap < -max(np.std(mine), np.std(theirs)) else "level or ahead"
+            if min(len(mine), len(theirs)) < 3:
+                verdict = f"open ({verdict} so far)"
+            lines.append(f"| {lever} | {dataset} | {_fmt(theirs)} ({len(theirs)}) | {_fmt(mine)} ({len(mine)}) | "
+                         f"{gap:+.1f} | {verdict} |")  # fmt: skip
     return [*lines, ""]
 
 

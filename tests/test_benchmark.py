@@ -127,6 +127,7 @@ def test_smoke_suite_writes_table_plots_and_results(tmp_path):
         # The kept file says when and on what it was made, since the results page no longer does.
         assert kept["provenance"]["versions"]["torch"] == th.__version__
         assert kept["provenance"]["cpu"] and kept["provenance"]["date"][:4].isdigit()
+        assert len(kept["provenance"]["load_average"]) == 3
     table = (out / "table.md").read_text()
     assert all(f"| {d} |" in table for d in suite.datasets)
     assert "[benchmark] 6/6" in proc.stdout + proc.stderr  # progress lines

@@ -78,6 +78,9 @@ def run_provenance() -> dict[str, Any]:
         "versions": versions,
         "cpu": cpu_model(),
         "torch_threads": th.get_num_threads(),
+        # A CPU second does less work on a busy machine (shared caches and cores), so a run under a CPU budget says
+        # how busy its machine was: the load averages of the last 1, 5 and 15 minutes when it was written.
+        "load_average": [round(load, 2) for load in os.getloadavg()] if hasattr(os, "getloadavg") else None,
         **source_commit(),
     }
 

@@ -58,6 +58,15 @@ LEVERS: dict[str, AlgorithmSpec] = {
         {"context_len": 1, "max_grad_norm": float("inf")},
         policy_kwargs=SMALL,
     ),
+    # ... and without its prompt: at the stitch task's branch point b the prompt V(s) decides the branch (a failing
+    # episode arrives with V(s) 35-40, a succeeding one with 59-61, and V + 10 at that one step sends a failing
+    # episode to e), so does the transformer stitch as IQL's MLP actor does once the prompt is gone?
+    "vadt-small-ctx1-noprompt": _lever(
+        "vadt",
+        "lever: d_model 64, 2 blocks, context 1, no prompt",
+        {"context_len": 1},
+        policy_kwargs={**SMALL, "prompt": "none"},
+    ),
     "gadt-small": _lever("gadt", "lever: d_model 64, 2 blocks, context 5", {"context_len": 5}, policy_kwargs=SMALL),
     # The batch and the learning rate at equal time.
     "vadt-b256": _lever("vadt", "lever: batch 256 and learning rate 4e-4", {"batch_size": 256, "learning_rate": 4e-4}),

@@ -1,0 +1,90 @@
+"""
+What decides the branch at the stitch task's middle point b: V-ADT's prompt or its state? (issue 43)
+
+A V-ADT run of the ``cpu-time`` suite (its ``model.zip``) is rolled out from ``a``, ``--episodes`` episodes with
+resets seeded ``10_000 + episode`` (other starts than the benchmark's evaluations, from the same distribution). At
+the step where the episode reaches b (the first state within ``--radius`` of it) the prompt of that one step is
+shifted by each of ``--shifts`` (in the prompt's units, V(s) times the prompt scale), the rest of the episode is
+rolled out with the model's own prompts, and the return is recorded. A prompt that decides the branch shows as a
+return that flips between ``c`` (about 1.3) and ``e`` (13.0) with the shift, where the unshifted episodes split
+between the two.
+
+    python studies/stitch_branch_prompt.py RUN/model.zip --out benchmark_results/cpu-time/stitch_branch/NAME.json
+
+where RUN is a run's folder, ``benchmark_results/cpu-time/runs/<algorithm>/stitch/seed_<k>`` (the zip is not kept in
+the repository; the JSON is).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+from sb3_adt import VADT
+from sb3_adt.benchmark.training import source_commit
+from sb3_adt.datasets.stitch import POINT_B, STITCH_ENV_ID
+
+
+def rollout(model: VADT, seed: int, radius: float, shift: float) -> dict[str, Any]:
+    """One evaluation episode, the prompt shifted by ``shift`` at the first step within ``radius`` of b."""
+    high_level = model.policy.high_level
+    own = high_level.forward
+    env = gym.make(STITCH_ENV_ID)
+    obs, _ = env.reset(seed=10_000 + seed)
+    state, start, total, branch = None, np.array([True]), 0.0, None
+    for t in range(20):
+        at_branch = branch is None and float(np.linalg.norm(obs[:2] - POINT_B)) < radius
+        if at_branch:
+            with th.no_grad():
+                states = model.policy.normalize(th.as_tensor(obs[None], dtype=th.float32))
+                prompt = float(own(states).item())
+                # The critic's view of the two ways on: towards e (the d -> b -> e rows' action) and towards c.
+                q_e, q_c = (float(model.policy.critic.q_value(states, th.tensor([way])).item())
+                            for way in ([1.0, -1.0], [1.0, 1.0]))  # fmt: skip
+                value = float(model.policy.critic.value(states).item())
+            branch = {"step": t, "state": np.round(obs, 3).tolist(), "prompt": round(prompt, 3), "v": round(value, 2),
+                      "q_towards_e": round(q_e, 2), "q_towards_c": round(q_c, 2)}  # fmt: skip
+            high_level.forward = lambda states: own(states) + shift  # type: ignore[method-assign]
+        action, state = model.predict(obs[None], state=state, episode_start=start, deterministic=True)
+        high_level.forward = own  # type: ignore[method-assign]
+        if at_branch:
+            branch["action"] = np.round(action[0], 3).tolist()
+        start = np.array([False])
+        obs, reward, *_ = env.step(action[0])
+        total += float(reward)
+    return {"return": round(total, 2), "branch": branch}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("model", type=Path, help="a V-ADT zip trained on the stitch task")
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--radius", type=float, default=0.15, help="distance to b at which the branch step is")
+    parser.add_argument("--shifts", type=float, nargs="+", default=[-2.0, -1.0, 0.0, 1.0, 2.0])
+    parser.add_argument("--out", type=Path, default=None, help="where to write the results (JSON)")
+    args = parser.parse_args(argv)
+    th.set_num_threads(1)
+    model = VADT.load(args.model)
+    # The traced step of predict() holds the prompt it was traced with: the eager step reads the shifted one.
+    model.policy.traced_predict = False
+    results: dict[str, Any] = {"model": str(args.model), "scale": float(getattr(model.policy.high_level, "scale", 1.0)),
+                               "episodes": {}, **source_commit()}  # fmt: skip
+    for episode in range(args.episodes):
+        runs = {str(shift): rollout(model, episode, args.radius, shift) for shift in args.shifts}
+        results["episodes"][str(episode)] = runs
+        own = runs.get("0.0") or next(iter(runs.values()))
+        print(episode, "prompt at b", own["branch"] and own["branch"]["prompt"],
+              {shift: run["return"] for shift, run in runs.items()}, flush=True)  # fmt: skip
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(results, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -61,12 +61,50 @@ def rollout(model: VADT, seed: int, radius: float, shift: float) -> dict[str, An
     return {"return": round(total, 2), "branch": branch}
 
 
+def searched_rollout(model: VADT, seed: int, shifts: list[float]) -> dict[str, Any]:
+    """
+    One evaluation episode in which every step's prompt is V(s) plus the shift whose action the critic values most,
+    ``argmax_shift Q(s, pi(s, V(s) + shift))``: the high level choosing its prompt by the critic that already prefers
+    ``e``, in place of the in-sample V(s) alone.
+    """
+    high_level = model.policy.high_level
+    own = high_level.forward
+    env = gym.make(STITCH_ENV_ID)
+    obs, _ = env.reset(seed=10_000 + seed)
+    state, start, total, chosen = None, np.array([True]), 0.0, []
+    for _ in range(20):
+        states = model.policy.normalize(th.as_tensor(obs[None], dtype=th.float32))
+        options = []
+        for shift in shifts:
+            high_level.forward = lambda x, shift=shift: own(x) + shift  # type: ignore[method-assign]
+            action, next_state = model.predict(obs[None], state=state, episode_start=start, deterministic=True)
+            with th.no_grad():
+                scaled = th.as_tensor(model.policy.scale_action(action), dtype=th.float32)
+                q = float(model.policy.critic.q_value(states, scaled).item())
+            options.append((q, shift, action, next_state))
+        high_level.forward = own  # type: ignore[method-assign]
+        q, shift, action, state = max(options, key=lambda option: option[0])
+        chosen.append(shift)
+        start = np.array([False])
+        obs, reward, *_ = env.step(action[0])
+        total += float(reward)
+    return {"return": round(total, 2), "shifts": chosen}
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("model", type=Path, help="a V-ADT zip trained on the stitch task")
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--radius", type=float, default=0.15, help="distance to b at which the branch step is")
     parser.add_argument("--shifts", type=float, nargs="+", default=[-2.0, -1.0, 0.0, 1.0, 2.0])
+    parser.add_argument(
+        "--search",
+        type=float,
+        nargs="*",
+        default=None,
+        metavar="SHIFT",
+        help="also roll out with every step's prompt chosen among V(s) + SHIFT by the critic's Q",
+    )
     parser.add_argument("--out", type=Path, default=None, help="where to write the results (JSON)")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
@@ -81,6 +119,10 @@ def main(argv: list[str] | None = None) -> None:
         own = runs.get("0.0") or next(iter(runs.values()))
         print(episode, "prompt at b", own["branch"] and own["branch"]["prompt"],
               {shift: run["return"] for shift, run in runs.items()}, flush=True)  # fmt: skip
+    if args.search:
+        searched = {str(episode): searched_rollout(model, episode, args.search) for episode in range(args.episodes)}
+        results["searched"] = {"shifts": args.search, "episodes": searched}
+        print("searched prompts:", {episode: run["return"] for episode, run in searched.items()}, flush=True)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1) + "\n")

@@ -43,13 +43,14 @@ def rollout(model: VADT, seed: int, radius: float, shift: float) -> dict[str, An
         if at_branch:
             with th.no_grad():
                 states = model.policy.normalize(th.as_tensor(obs[None], dtype=th.float32))
-                prompt = float(own(states).item())
+                prompt = own(states)
+                prompt = float(prompt.item()) if prompt.numel() else None  # a model without a prompt has none
                 # The critic's view of the two ways on: towards e (the d -> b -> e rows' action) and towards c.
                 q_e, q_c = (float(model.policy.critic.q_value(states, th.tensor([way])).item())
                             for way in ([1.0, -1.0], [1.0, 1.0]))  # fmt: skip
                 value = float(model.policy.critic.value(states).item())
-            branch = {"step": t, "state": np.round(obs, 3).tolist(), "prompt": round(prompt, 3), "v": round(value, 2),
-                      "q_towards_e": round(q_e, 2), "q_towards_c": round(q_c, 2)}  # fmt: skip
+            branch = {"step": t, "state": np.round(obs, 3).tolist(), "prompt": prompt and round(prompt, 3),
+                      "v": round(value, 2), "q_towards_e": round(q_e, 2), "q_towards_c": round(q_c, 2)}  # fmt: skip
             high_level.forward = lambda states: own(states) + shift  # type: ignore[method-assign]
         action, state = model.predict(obs[None], state=state, episode_start=start, deterministic=True)
         high_level.forward = own  # type: ignore[method-assign]

@@ -299,10 +299,8 @@ def screen_table(references: dict[str, Any]) -> list[str]:
     lever's mean is below the default's by more than the larger of the two seeds' standard deviations; a lever is
     adoptable only with its three screen seeds and the default's on every row, and no row lost.
     """
-    from sb3_adt.benchmark.runner import load_results
-
     folder = ROOT / "benchmark_results" / "cpu-time"
-    runs = [r for r in load_results(folder) if r.error is None and r.seed in (0, 1, 2)] if folder.exists() else []
+    runs = [r for r in kept("cpu-time") if r.error is None and r.seed in (0, 1, 2)] if folder.exists() else []
     final: dict[tuple[str, str], list[float]] = {}
     for r in runs:
         final.setdefault((r.algorithm, r.dataset), []).append(

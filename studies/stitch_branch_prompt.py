@@ -18,7 +18,9 @@ the repository; the JSON is).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -31,10 +33,20 @@ from sb3_adt.benchmark.training import source_commit
 from sb3_adt.datasets.stitch import POINT_B, STITCH_ENV_ID
 
 
-def rollout(model: VADT, seed: int, radius: float, shift: float) -> dict[str, Any]:
-    """One evaluation episode, the prompt shifted by ``shift`` at the first step within ``radius`` of b."""
+@contextlib.contextmanager
+def shifted_prompt(model: VADT, shift: float) -> Iterator[None]:
+    """Inside the block the high level's prompt is its own plus ``shift``; its own again after, whatever happens."""
     high_level = model.policy.high_level
     own = high_level.forward
+    high_level.forward = lambda states: own(states) + shift  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        high_level.forward = own  # type: ignore[method-assign]
+
+
+def rollout(model: VADT, seed: int, radius: float, shift: float) -> dict[str, Any]:
+    """One evaluation episode, the prompt shifted by ``shift`` at the first step within ``radius`` of b."""
     env = gym.make(STITCH_ENV_ID)
     obs, _ = env.reset(seed=10_000 + seed)
     state, start, total, branch = None, np.array([True]), 0.0, None
@@ -43,7 +55,7 @@ def rollout(model: VADT, seed: int, radius: float, shift: float) -> dict[str, An
         if at_branch:
             with th.no_grad():
                 states = model.policy.normalize(th.as_tensor(obs[None], dtype=th.float32))
-                prompt = own(states)
+                prompt = model.policy.high_level(states)
                 prompt = float(prompt.item()) if prompt.numel() else None  # a model without a prompt has none
                 # The critic's view of the two ways on: towards e (the d -> b -> e rows' action) and towards c.
                 q_e, q_c = (float(model.policy.critic.q_value(states, th.tensor([way])).item())
@@ -51,9 +63,8 @@ def rollout(model: VADT, seed: int, radius: float, shift: float) -> dict[str, An
                 value = float(model.policy.critic.value(states).item())
             branch = {"step": t, "state": np.round(obs, 3).tolist(), "prompt": prompt and round(prompt, 3),
                       "v": round(value, 2), "q_towards_e": round(q_e, 2), "q_towards_c": round(q_c, 2)}  # fmt: skip
-            high_level.forward = lambda states: own(states) + shift  # type: ignore[method-assign]
-        action, state = model.predict(obs[None], state=state, episode_start=start, deterministic=True)
-        high_level.forward = own  # type: ignore[method-assign]
+        with shifted_prompt(model, shift if at_branch else 0.0):
+            action, state = model.predict(obs[None], state=state, episode_start=start, deterministic=True)
         if at_branch:
             branch["action"] = np.round(action[0], 3).tolist()
         start = np.array([False])
@@ -68,8 +79,6 @@ def searched_rollout(model: VADT, seed: int, shifts: list[float]) -> dict[str, A
     ``argmax_shift Q(s, pi(s, V(s) + shift))``: the high level choosing its prompt by the critic that already prefers
     ``e``, in place of the in-sample V(s) alone.
     """
-    high_level = model.policy.high_level
-    own = high_level.forward
     env = gym.make(STITCH_ENV_ID)
     obs, _ = env.reset(seed=10_000 + seed)
     state, start, total, chosen = None, np.array([True]), 0.0, []
@@ -77,13 +86,12 @@ def searched_rollout(model: VADT, seed: int, shifts: list[float]) -> dict[str, A
         states = model.policy.normalize(th.as_tensor(obs[None], dtype=th.float32))
         options = []
         for shift in shifts:
-            high_level.forward = lambda x, shift=shift: own(x) + shift  # type: ignore[method-assign]
-            action, next_state = model.predict(obs[None], state=state, episode_start=start, deterministic=True)
+            with shifted_prompt(model, shift):
+                action, next_state = model.predict(obs[None], state=state, episode_start=start, deterministic=True)
             with th.no_grad():
                 scaled = th.as_tensor(model.policy.scale_action(action), dtype=th.float32)
                 q = float(model.policy.critic.q_value(states, scaled).item())
             options.append((q, shift, action, next_state))
-        high_level.forward = own  # type: ignore[method-assign]
         q, shift, action, state = max(options, key=lambda option: option[0])
         chosen.append(shift)
         start = np.array([False])
